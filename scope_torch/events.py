@@ -1,0 +1,366 @@
+"""The data every estimator consumes: per-arm measurements, contact events and ground truth.
+
+Frames and units (SI throughout: metres, newtons, newton-metres, radians, seconds):
+
+* ``world``: the rig's fixed frame (for a single robot, its base frame is fine).
+* ``E`` (``ee``): an arm's end-effector frame: origin between the finger pads (for the poking
+  arm, at the centre of the poker's mounting disk), z the approach direction, y the finger
+  closing axis. The hand plane is E's x-z plane.
+* ``obj``: a grasped object's mesh frame; ``T_ee_obj`` is its pose in E.
+
+``ArmMeasurement.wrench`` is the wrench ``[f; m]`` that the *environment applies to the grasped
+object*, expressed in E and taken about E's origin (what a wrist force-torque sensor would read
+after gravity compensation, with the sign of an external load). ``wrench_cov`` is the calibrated
+sensor noise covariance Sigma_m of that wrench, (6, 6), in the same units.
+
+Every tensor field may carry leading batch dimensions (a batch of trials): ``T_world_ee``
+``(..., 4, 4)``, ``wrench`` ``(..., 6)``, ``wrench_cov`` ``(..., 6, 6)``, ``gripper_width``
+``(...)``. The object model is shared by the batch.
+
+Events are saved to ``.npz`` (see :func:`save_events` and docs/data_format.md); recorded robot
+data can be written in the same form and loaded with :func:`load_events`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = [
+    "ArmMeasurement",
+    "ContactEvent",
+    "GroundTruth",
+    "save_events",
+    "load_events",
+    "stack_events",
+    "FORMAT_VERSION",
+]
+
+FORMAT_VERSION = 1
+ARMS = ("poker", "tool")
+
+
+def _as_tensor(x: Any, name: str, dtype: torch.dtype | None = None) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x if dtype is None else x.to(dtype)
+    try:
+        return torch.as_tensor(np.asarray(x), dtype=dtype or torch.float64)
+    except Exception as e:  # noqa: BLE001
+        raise TypeError(f"{name} must be a tensor or array, got {type(x).__name__}") from e
+
+
+def _check(x: torch.Tensor, tail: tuple[int, ...], name: str, batch: torch.Size | None) -> None:
+    if x.dim() < len(tail) or tuple(x.shape[x.dim() - len(tail) :]) != tail:
+        want = ", ".join(["..."] + [str(t) for t in tail])
+        raise ValueError(f"{name} must have shape ({want}), got {tuple(x.shape)}")
+    if batch is not None and x.shape[: x.dim() - len(tail)] != batch:
+        raise ValueError(
+            f"{name} has batch shape {tuple(x.shape[: x.dim() - len(tail)])}, expected "
+            f"{tuple(batch)} (the batch shape of T_world_ee)"
+        )
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{name} contains NaN or inf")
+
+
+@dataclass
+class ArmMeasurement:
+    """What one arm knows at a contact event. See the module docstring for frames and units.
+
+    Attributes:
+        T_world_ee: ``(..., 4, 4)`` end-effector pose in the world frame.
+        wrench: ``(..., 6)`` ``[f; m]`` applied by the environment to the grasped object, in E,
+            about E's origin.
+        wrench_cov: ``(..., 6, 6)`` calibrated noise covariance Sigma_m of ``wrench``; symmetric
+            positive definite.
+        object: the grasped :class:`~scope_torch.objects.ObjectModel`.
+        gripper_width: ``(...)`` finger opening in metres (the poker's disk thickness for the
+            poking arm).
+        q: optional ``(..., 7)`` joint positions at the event.
+        tau_ext: optional ``(..., 7)`` external joint torques at the event.
+        series: optional raw time series the event was taken from, e.g. ``{"t": (T,),
+            "wrench": (T, 6), "steady": (2,) sample range, "contact": (2,) sample range}``.
+    """
+
+    T_world_ee: torch.Tensor
+    wrench: torch.Tensor
+    wrench_cov: torch.Tensor
+    object: Any
+    gripper_width: torch.Tensor | float = 0.0
+    q: torch.Tensor | None = None
+    tau_ext: torch.Tensor | None = None
+    series: dict[str, torch.Tensor] | None = None
+
+    def __post_init__(self) -> None:
+        self.T_world_ee = _as_tensor(self.T_world_ee, "T_world_ee")
+        dtype = self.T_world_ee.dtype
+        _check(self.T_world_ee, (4, 4), "T_world_ee", None)
+        batch = self.T_world_ee.shape[:-2]
+        self.wrench = _as_tensor(self.wrench, "wrench", dtype)
+        _check(self.wrench, (6,), "wrench", batch)
+        self.wrench_cov = _as_tensor(self.wrench_cov, "wrench_cov", dtype)
+        _check(self.wrench_cov, (6, 6), "wrench_cov", batch)
+        check_covariance(self.wrench_cov, "wrench_cov")
+        gw = _as_tensor(self.gripper_width, "gripper_width", dtype)
+        self.gripper_width = gw.expand(batch) if gw.dim() == 0 else gw
+        _check(self.gripper_width, (), "gripper_width", batch)
+        for name in ("q", "tau_ext"):
+            v = getattr(self, name)
+            if v is not None:
+                v = _as_tensor(v, name, dtype)
+                _check(v, (v.shape[-1],), name, batch)
+                setattr(self, name, v)
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.T_world_ee.shape[:-2]
+
+    @property
+    def force_world(self) -> torch.Tensor:
+        """``(..., 3)`` the measured force rotated into the world frame."""
+        return (self.T_world_ee[..., :3, :3] @ self.wrench[..., :3, None])[..., 0]
+
+    def to(self, dtype: torch.dtype | None = None, device: Any = None) -> ArmMeasurement:
+        kw = {}
+        for f in ("T_world_ee", "wrench", "wrench_cov", "gripper_width", "q", "tau_ext"):
+            v = getattr(self, f)
+            kw[f] = None if v is None else v.to(dtype=dtype or v.dtype, device=device)
+        obj = self.object.to(dtype=dtype, device=device) if hasattr(self.object, "to") else None
+        return replace(self, object=obj if obj is not None else self.object, **kw)
+
+    def __getitem__(self, idx: Any) -> ArmMeasurement:
+        if not self.batch_shape:
+            raise IndexError("this ArmMeasurement has no batch dimension to index")
+        kw = {}
+        for f in ("T_world_ee", "wrench", "wrench_cov", "gripper_width", "q", "tau_ext"):
+            v = getattr(self, f)
+            kw[f] = None if v is None else v[idx]
+        return replace(self, series=None, **kw)
+
+
+def check_covariance(cov: torch.Tensor, name: str = "wrench_cov") -> None:
+    """Raise ValueError unless ``cov (..., n, n)`` is symmetric positive definite."""
+    if not torch.isfinite(cov).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    asym = (cov - cov.transpose(-1, -2)).abs().amax() if cov.numel() else 0.0
+    scale = cov.abs().amax() if cov.numel() else 1.0
+    if float(asym) > 1e-9 * max(float(scale), 1e-300):
+        raise ValueError(f"{name} is not symmetric (max |S - S^T| = {float(asym):.3e})")
+    if cov.numel():
+        eig = torch.linalg.eigvalsh(0.5 * (cov + cov.transpose(-1, -2)).double())
+        if float(eig.amin()) <= 0.0:
+            raise ValueError(
+                f"{name} is singular or not positive definite (smallest eigenvalue "
+                f"{float(eig.amin()):.3e}); a calibrated Sigma_m needs a positive variance on "
+                "every axis"
+            )
+
+
+@dataclass
+class GroundTruth:
+    """Simulator ground truth of one event (or a batch of them).
+
+    Attributes:
+        T_ee_obj: ``{"poker": (..., 4, 4), "tool": (..., 4, 4)}`` true in-hand object poses.
+        contact_point: ``(..., 3)`` world frame, metres.
+        contact_force: ``(..., 3)`` world frame, newtons: the force the poker applies to the
+            tool (the poker feels its opposite).
+    """
+
+    T_ee_obj: dict[str, torch.Tensor]
+    contact_point: torch.Tensor
+    contact_force: torch.Tensor
+
+    def __post_init__(self) -> None:
+        missing = set(ARMS) - set(self.T_ee_obj)
+        if missing:
+            raise ValueError(f"GroundTruth.T_ee_obj needs keys {ARMS}, missing {sorted(missing)}")
+        for k in ARMS:
+            _check(self.T_ee_obj[k], (4, 4), f"T_ee_obj[{k!r}]", None)
+        _check(self.contact_point, (3,), "contact_point", None)
+        _check(self.contact_force, (3,), "contact_force", None)
+
+    def __getitem__(self, idx: Any) -> GroundTruth:
+        return GroundTruth(
+            {k: v[idx] for k, v in self.T_ee_obj.items()},
+            self.contact_point[idx],
+            self.contact_force[idx],
+        )
+
+
+@dataclass
+class ContactEvent:
+    """One contact between the poker (poking arm) and the tool (holding arm), or a batch."""
+
+    poker: ArmMeasurement
+    tool: ArmMeasurement
+    truth: GroundTruth | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ARMS:
+            if not isinstance(getattr(self, name), ArmMeasurement):
+                raise TypeError(
+                    f"ContactEvent.{name} must be an ArmMeasurement, got "
+                    f"{type(getattr(self, name)).__name__}"
+                )
+        if self.poker.batch_shape != self.tool.batch_shape:
+            raise ValueError(
+                f"poker and tool measurements have different batch shapes "
+                f"{tuple(self.poker.batch_shape)} and {tuple(self.tool.batch_shape)}"
+            )
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.poker.batch_shape
+
+    def __len__(self) -> int:
+        if not self.batch_shape:
+            raise TypeError("a single ContactEvent has no len(); it is not a batch")
+        return self.batch_shape[0]
+
+    def __getitem__(self, idx: Any) -> ContactEvent:
+        truth = None if self.truth is None else self.truth[idx]
+        return ContactEvent(self.poker[idx], self.tool[idx], truth, dict(self.info))
+
+    def to(self, dtype: torch.dtype | None = None, device: Any = None) -> ContactEvent:
+        truth = self.truth
+        if truth is not None:
+            truth = GroundTruth(
+                {k: v.to(dtype=dtype or v.dtype, device=device) for k, v in truth.T_ee_obj.items()},
+                truth.contact_point.to(dtype=dtype or truth.contact_point.dtype, device=device),
+                truth.contact_force.to(dtype=dtype or truth.contact_force.dtype, device=device),
+            )
+        return ContactEvent(
+            self.poker.to(dtype, device), self.tool.to(dtype, device), truth, dict(self.info)
+        )
+
+
+def stack_events(events: list[ContactEvent]) -> ContactEvent:
+    """Stack single events (same objects) into one batched event with a leading dimension."""
+    if not events:
+        raise ValueError("stack_events needs at least one event")
+
+    def stack_arm(arms: list[ArmMeasurement]) -> ArmMeasurement:
+        a0 = arms[0]
+        for a in arms[1:]:
+            if a.object is not a0.object and getattr(a.object, "name", 1) != getattr(
+                a0.object, "name", 2
+            ):
+                raise ValueError("stack_events: all events must use the same objects per arm")
+        kw: dict[str, Any] = {}
+        for f in ("T_world_ee", "wrench", "wrench_cov", "gripper_width"):
+            kw[f] = torch.stack([getattr(a, f) for a in arms])
+        for f in ("q", "tau_ext"):
+            vals = [getattr(a, f) for a in arms]
+            kw[f] = None if any(v is None for v in vals) else torch.stack(vals)
+        return ArmMeasurement(object=a0.object, **kw)
+
+    truths = [e.truth for e in events]
+    truth = None
+    if all(t is not None for t in truths):
+        truth = GroundTruth(
+            {k: torch.stack([t.T_ee_obj[k] for t in truths]) for k in ARMS},
+            torch.stack([t.contact_point for t in truths]),
+            torch.stack([t.contact_force for t in truths]),
+        )
+    return ContactEvent(
+        stack_arm([e.poker for e in events]),
+        stack_arm([e.tool for e in events]),
+        truth,
+        dict(events[0].info),
+    )
+
+
+def _object_ref(obj: Any) -> str:
+    for attr in ("source", "path", "mesh_path", "name"):
+        v = getattr(obj, attr, None)
+        if v:
+            return str(v)
+    raise ValueError("cannot save an event whose object has neither a name nor a source path")
+
+
+def save_events(path: str | Path, event: ContactEvent) -> None:
+    """Write a (possibly batched) event to ``.npz``; the layout is in docs/data_format.md.
+
+    Keys: ``format_version``; per arm ``A`` in {poker, tool}: ``A/T_world_ee``, ``A/wrench``,
+    ``A/wrench_cov``, ``A/gripper_width``, ``A/object`` (a built-in name or a mesh path),
+    optionally ``A/q``, ``A/tau_ext`` and ``A/series/<name>``; optionally ``truth/T_ee_obj/poker``,
+    ``truth/T_ee_obj/tool``, ``truth/contact_point``, ``truth/contact_force``; ``info`` (JSON).
+    """
+    arrays: dict[str, np.ndarray] = {"format_version": np.array(FORMAT_VERSION)}
+    for arm in ARMS:
+        m: ArmMeasurement = getattr(event, arm)
+        for f in fields(m):
+            v = getattr(m, f.name)
+            if f.name == "object":
+                arrays[f"{arm}/object"] = np.array(_object_ref(v))
+            elif f.name == "series":
+                for k, s in (v or {}).items():
+                    arrays[f"{arm}/series/{k}"] = torch.as_tensor(s).detach().cpu().numpy()
+            elif v is not None:
+                arrays[f"{arm}/{f.name}"] = v.detach().cpu().numpy()
+    if event.truth is not None:
+        for k in ARMS:
+            arrays[f"truth/T_ee_obj/{k}"] = event.truth.T_ee_obj[k].detach().cpu().numpy()
+        arrays["truth/contact_point"] = event.truth.contact_point.detach().cpu().numpy()
+        arrays["truth/contact_force"] = event.truth.contact_force.detach().cpu().numpy()
+    arrays["info"] = np.array(json.dumps(event.info, default=str))
+    np.savez_compressed(Path(path), **arrays)
+
+
+def load_events(
+    path: str | Path, objects: dict[str, Any] | None = None, dtype: torch.dtype = torch.float64
+) -> ContactEvent:
+    """Read an event file written by :func:`save_events` (or by hand in the same layout).
+
+    ``objects`` may map "poker"/"tool" to already loaded ObjectModels; otherwise the stored
+    object reference is passed to :func:`scope_torch.objects.load_object`.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"event file not found: {path}")
+    with np.load(path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    version = int(data.get("format_version", -1))
+    if version != FORMAT_VERSION:
+        raise ValueError(f"{path}: format_version {version}, this library reads {FORMAT_VERSION}")
+    arms = {}
+    for arm in ARMS:
+        need = [f"{arm}/{k}" for k in ("T_world_ee", "wrench", "wrench_cov", "object")]
+        missing = [k for k in need if k not in data]
+        if missing:
+            raise ValueError(f"{path}: missing keys {missing}")
+        obj = (objects or {}).get(arm)
+        if obj is None:
+            from .objects import load_object
+
+            obj = load_object(str(data[f"{arm}/object"]))
+        series = {
+            k.split("/", 2)[2]: torch.as_tensor(v) for k, v in data.items()
+            if k.startswith(f"{arm}/series/")
+        }
+        t = lambda k: None if k not in data else torch.as_tensor(data[k], dtype=dtype)  # noqa: E731
+        arms[arm] = ArmMeasurement(
+            T_world_ee=t(f"{arm}/T_world_ee"),
+            wrench=t(f"{arm}/wrench"),
+            wrench_cov=t(f"{arm}/wrench_cov"),
+            object=obj,
+            gripper_width=t(f"{arm}/gripper_width") if f"{arm}/gripper_width" in data else 0.0,
+            q=t(f"{arm}/q"),
+            tau_ext=t(f"{arm}/tau_ext"),
+            series=series or None,
+        )
+    truth = None
+    if "truth/contact_point" in data:
+        truth = GroundTruth(
+            {k: torch.as_tensor(data[f"truth/T_ee_obj/{k}"], dtype=dtype) for k in ARMS},
+            torch.as_tensor(data["truth/contact_point"], dtype=dtype),
+            torch.as_tensor(data["truth/contact_force"], dtype=dtype),
+        )
+    info = json.loads(str(data["info"])) if "info" in data else {}
+    return ContactEvent(arms["poker"], arms["tool"], truth, info)
