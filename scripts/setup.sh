@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Set up scope_torch on a fresh Debian machine: system library, .venv, CPU torch, the package.
+# Usage: bash scripts/setup.sh [EXTRAS]   e.g. "test" or "test,bench" (default: none)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+extras="${1:-}"
+
+# pytorch-volumetric imports open3d, which needs libusb-1.0 from the system.
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+  if [ "$(id -u)" -eq 0 ]; then
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0
+  else
+    sudo apt-get update -qq
+    sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0
+  fi
+fi
+
+[ -x .venv/bin/python ] || python3 -m venv .venv
+.venv/bin/pip install -q --upgrade pip
+# Pinned CPU build: an unpinned torch pulls a multi-GB CUDA build.
+.venv/bin/pip install -q torch==2.13.0
+if [ -n "$extras" ]; then
+  .venv/bin/pip install -q -e ".[${extras}]"
+else
+  .venv/bin/pip install -q -e .
+fi
+echo "scope_torch installed in .venv"
