@@ -1,0 +1,1008 @@
+"""Robot kinematics: forward kinematics, geometric Jacobians, wrench <-> joint torques, IK.
+
+A :class:`Robot` wraps a pytorch-kinematics serial chain from the robot's base link
+(``panda_link0``) to its end-effector frame E (``panda_ee``), built from a URDF in ``robots/``.
+
+Frames and units (everything in SI: metres, radians, newtons, newton-metres):
+
+- *base frame*: the root link of the URDF (``panda_link0``). Poses, Jacobians and IK targets
+  are expressed in it unless a name says otherwise.
+- *ee frame* E (``panda_ee``): for the gripper arm (``"panda"``) the centre between the two
+  finger pads, 0.1034 m along the hand's z axis from ``panda_hand``; z is the approach
+  direction, y the finger closing axis (the fingers move along -y and +y). For the poking arm
+  (``"panda_poker"``) the centre of the poker's mounting disk (disk in the x-z plane of E, rod
+  along +z). See ``robots/README.md``.
+- Twists and wrenches are 6-vectors ``[linear; angular]``: twist ``[v; w]``, wrench
+  ``[force; torque]``, both at (about) the ee origin.
+
+Batching: every method takes any number of leading batch dimensions, ``q`` of shape
+``(..., 7)`` (or ``(7,)``), and returns tensors with the same leading shape. There are no
+Python loops over batch elements. The dtype and device of the results follow ``q`` (a chain
+copy in that dtype/device is made once and cached); Python lists are read in the robot's own
+dtype (float64 by default).
+
+Joint limits: a ``q`` outside the URDF joint limits triggers a :class:`JointLimitWarning` that
+names the joints, not an error, so that recorded data slightly past the limits still gives
+numbers. Only :meth:`Robot.inverse_kinematics` enforces the limits (by clamping).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import warnings
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import pytorch_kinematics as pk
+import torch
+from pytorch_kinematics.transforms import rotation_conversions as _rc
+
+from ._paths import robots_dir
+
+__all__ = [
+    "GripperSpec",
+    "IllConditionedWarning",
+    "JointLimitWarning",
+    "Rig",
+    "RigArm",
+    "Robot",
+    "Table",
+    "known_robots",
+    "load_rig",
+    "load_robot",
+    "pose_error",
+]
+
+
+class IllConditionedWarning(RuntimeWarning):
+    """The end-effector Jacobian is close to singular: a wrench estimate from joint torques is
+    unreliable along its weak directions."""
+
+
+class JointLimitWarning(RuntimeWarning):
+    """A joint vector lies outside the URDF joint limits (results are still computed)."""
+
+
+@dataclass(frozen=True)
+class GripperSpec:
+    """What the end effector holds an object with.
+
+    kind: ``"parallel"`` (two fingers with square pads, closing along y of E) or ``"poker"``
+        (no fingers: the poker is rigidly mounted; its disk at the origin of E stands in for
+        the grasped region).
+    pad_size: side of the square finger pads in metres (parallel gripper).
+    disk_radius, disk_thickness: the poker's mounting disk (poker), metres.
+    """
+
+    kind: str
+    pad_size: float = 0.018
+    disk_radius: float = 0.010
+    disk_thickness: float = 0.010
+
+
+_KNOWN_ROBOTS: dict[str, tuple[str, GripperSpec]] = {
+    "panda": ("panda.urdf", GripperSpec("parallel")),
+    "panda_poker": ("panda_poker.urdf", GripperSpec("poker")),
+}
+
+# Joint-limit check tolerance (rad or m): values this close past a limit are not reported.
+_LIMIT_TOL = 1e-9
+
+
+def known_robots() -> list[str]:
+    """Names accepted by :func:`load_robot`."""
+    return sorted(_KNOWN_ROBOTS)
+
+
+# --------------------------------------------------------------------------------------------
+# URDF reading (float64, independent of pytorch-kinematics' own parser)
+# --------------------------------------------------------------------------------------------
+
+
+def _floats(text: str | None, n: int, default: float = 0.0) -> np.ndarray:
+    if text is None:
+        return np.full(n, default, dtype=np.float64)
+    vals = np.array([float(t) for t in text.split()], dtype=np.float64)
+    if vals.shape != (n,):
+        raise ValueError(f"expected {n} numbers in URDF attribute, got {text!r}")
+    return vals
+
+
+def _rpy_matrix(rpy: np.ndarray) -> np.ndarray:
+    """URDF fixed-axis roll-pitch-yaw: R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(p),
+        math.sin(p),
+        math.cos(y),
+        math.sin(y),
+    )
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def _origin_matrix(elem: ET.Element | None) -> np.ndarray:
+    T = np.eye(4)
+    if elem is None:
+        return T
+    o = elem.find("origin")
+    if o is None:
+        return T
+    T[:3, :3] = _rpy_matrix(_floats(o.get("rpy"), 3))
+    T[:3, 3] = _floats(o.get("xyz"), 3)
+    return T
+
+
+@dataclass
+class _UrdfJoint:
+    name: str
+    type: str
+    parent: str
+    child: str
+    T_origin: np.ndarray  # (4, 4) parent -> joint frame at q = 0
+    axis: np.ndarray  # (3,) unit, in the joint frame
+
+
+@dataclass
+class _UrdfInfo:
+    robot_name: str
+    links: list[str]
+    joints: dict[str, _UrdfJoint]  # by child link
+    collisions: dict[str, list[tuple[str, dict[str, Any], np.ndarray]]]
+
+
+def _parse_urdf(text: str) -> _UrdfInfo:
+    root = ET.fromstring(text)
+    links = [ln.get("name") for ln in root.findall("link")]
+    joints: dict[str, _UrdfJoint] = {}
+    for j in root.findall("joint"):
+        axis_el = j.find("axis")
+        axis = _floats(None if axis_el is None else axis_el.get("xyz"), 3, 0.0)
+        if axis_el is None:
+            axis = np.array([1.0, 0.0, 0.0])  # URDF default axis
+        axis = axis / np.linalg.norm(axis)
+        child = j.find("child").get("link")
+        joints[child] = _UrdfJoint(
+            name=j.get("name"),
+            type=j.get("type"),
+            parent=j.find("parent").get("link"),
+            child=child,
+            T_origin=_origin_matrix(j),
+            axis=axis,
+        )
+    collisions: dict[str, list[tuple[str, dict[str, Any], np.ndarray]]] = {}
+    for ln in root.findall("link"):
+        items = []
+        for c in ln.findall("collision"):
+            g = c.find("geometry")
+            if g is None or len(g) == 0:
+                continue
+            geom = g[0]
+            T = _origin_matrix(c)
+            if geom.tag == "box":
+                items.append(("box", {"size": tuple(_floats(geom.get("size"), 3).tolist())}, T))
+            elif geom.tag == "cylinder":
+                items.append(
+                    (
+                        "cylinder",
+                        {"radius": float(geom.get("radius")), "length": float(geom.get("length"))},
+                        T,
+                    )
+                )
+            elif geom.tag == "sphere":
+                items.append(("sphere", {"radius": float(geom.get("radius"))}, T))
+            # meshes and other geometry are not primitives: skipped
+        collisions[ln.get("name")] = _merge_capsules(items)
+    return _UrdfInfo(root.get("name", ""), links, joints, collisions)
+
+
+def _merge_capsules(
+    items: list[tuple[str, dict[str, Any], np.ndarray]], tol: float = 1e-6
+) -> list[tuple[str, dict[str, Any], np.ndarray]]:
+    """URDF has no capsule: a capsule is written as a cylinder plus two spheres of the same
+    radius centred on its end faces. Merge each such triple into one ``"capsule"`` primitive
+    (params radius, length = length of the cylindrical part; axis z of T_link_prim)."""
+    used: set[int] = set()
+    out = []
+    for i, (kind, par, T) in enumerate(items):
+        if kind != "cylinder":
+            continue
+        ends = [T[:3, :3] @ np.array([0.0, 0.0, s * par["length"] / 2]) + T[:3, 3] for s in (-1, 1)]
+        found = []
+        for e in ends:
+            for k, (k2, p2, T2) in enumerate(items):
+                if (
+                    k2 == "sphere"
+                    and k not in used
+                    and k not in found
+                    and abs(p2["radius"] - par["radius"]) < tol
+                    and np.linalg.norm(T2[:3, 3] - e) < tol
+                ):
+                    found.append(k)
+                    break
+        if len(found) == 2:
+            used.update(found)
+            used.add(i)
+            out.append(("capsule", dict(par), T))
+    out += [it for i, it in enumerate(items) if i not in used]
+    return out
+
+
+def _build_chain(text: str, info: _UrdfInfo, ee_link: str, base_link: str | None) -> pk.SerialChain:
+    """Serial chain base -> ee in float64 with exact joint offsets.
+
+    pytorch-kinematics' URDF reader converts every joint origin through float32 (rpy ->
+    quaternion and xyz), which leaves ~1e-7 m / rad errors in the offsets even after
+    ``.to(float64)``. We keep its parser for the tree, joint types, axes and limits and
+    overwrite the offsets with float64 matrices computed from the URDF text.
+    """
+    full = pk.build_chain_from_urdf(text)
+
+    def fix(frame: Any) -> None:
+        j = info.joints.get(frame.name)
+        frame.link.offset = None  # URDF links carry no frame offset
+        if j is not None:
+            frame.joint.offset = pk.Transform3d(
+                matrix=torch.tensor(j.T_origin, dtype=torch.float64), dtype=torch.float64
+            )
+            frame.joint.axis = torch.tensor(j.axis, dtype=torch.float64)
+        else:
+            frame.joint.offset = None
+        for c in frame.children:
+            fix(c)
+
+    fix(full._root)
+    return pk.SerialChain(full, ee_link, base_link or "", dtype=torch.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# small batched helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _skew(v: torch.Tensor) -> torch.Tensor:
+    z = torch.zeros_like(v[..., 0])
+    return torch.stack(
+        [
+            torch.stack([z, -v[..., 2], v[..., 1]], -1),
+            torch.stack([v[..., 2], z, -v[..., 0]], -1),
+            torch.stack([-v[..., 1], v[..., 0], z], -1),
+        ],
+        -2,
+    )
+
+
+def _rot_log(R: torch.Tensor) -> torch.Tensor:
+    """Rotation vector (..., 3) of rotation matrices (..., 3, 3), angle in [0, pi]."""
+    quat = _rc.matrix_to_quaternion(R)
+    quat = torch.where(quat[..., :1] < 0, -quat, quat)
+    return _rc.quaternion_to_axis_angle(quat)
+
+
+def pose_error(T_target: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """Pose error (..., 6) ``[p_target - p; log(R_target R^T)]``, both parts in the frame the
+    poses are expressed in (metres, radians): the twist that moves ``T`` onto ``T_target``."""
+    dp = T_target[..., :3, 3] - T[..., :3, 3]
+    dr = _rot_log(T_target[..., :3, :3] @ T[..., :3, :3].transpose(-1, -2))
+    return torch.cat([dp, dr], dim=-1)
+
+
+def _blockdiag_rot(R: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """blockdiag(R, R) @ w for w (..., 6)."""
+    return torch.cat([(R @ w[..., :3, None])[..., 0], (R @ w[..., 3:, None])[..., 0]], dim=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# Robot
+# --------------------------------------------------------------------------------------------
+
+
+class Robot:
+    """A serial arm from its base link to an end-effector frame, on pytorch-kinematics.
+
+    Attributes:
+        name: robot name (registry name, else the URDF's ``<robot name>``).
+        urdf_path: the URDF file.
+        ee_link: the end-effector frame (``panda_ee``).
+        base_link: the base link (root of the serial chain).
+        n_joints, joint_names: the chain's actuated joints, in chain order.
+        lower, upper, velocity_limits, effort_limits: (n_joints,) tensors (rad, rad/s, N m).
+        chain: the pytorch-kinematics ``SerialChain`` (in the robot's dtype/device).
+        gripper: :class:`GripperSpec` (parallel fingers, or the poker mount when the URDF
+            has no finger joints).
+        collision_primitives: list of dicts, one per primitive of the URDF's ``<collision>``
+            elements on the chain's links and the finger links: ``link`` (name; finger links
+            need ``link_poses(q, width=...)``), ``type`` (``"capsule"``, ``"cylinder"``,
+            ``"box"`` or ``"sphere"``), ``params`` (capsule/cylinder: ``radius``, ``length``
+            of the cylindrical part along the primitive's z axis, centred; box: ``size``
+            (x, y, z) full edge lengths; sphere: ``radius``; metres) and ``T_link_prim``
+            (4, 4) pose of the primitive frame in the link frame. A URDF cylinder with two
+            spheres of its radius on its end faces is read as one capsule.
+        dtype, device: of the attribute tensors and of the chain.
+    """
+
+    def __init__(
+        self,
+        urdf_path: str | Path,
+        ee_link: str = "panda_ee",
+        *,
+        name: str | None = None,
+        base_link: str | None = None,
+        gripper: GripperSpec | None = None,
+        dtype: torch.dtype = torch.float64,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        path = Path(urdf_path)
+        if not path.is_file():
+            raise FileNotFoundError(f"URDF file not found: {path}")
+        text = path.read_text()
+        info = _parse_urdf(text)
+        if ee_link not in info.links:
+            raise ValueError(
+                f"ee_link {ee_link!r} is not a link of {path.name}; links: {', '.join(info.links)}"
+            )
+        if base_link is not None and base_link not in info.links:
+            raise ValueError(
+                f"base_link {base_link!r} is not a link of {path.name}; "
+                f"links: {', '.join(info.links)}"
+            )
+        chain64 = _build_chain(text, info, ee_link, base_link)
+        self.urdf_path = path
+        self.name = name or info.robot_name or path.stem
+        self.ee_link = ee_link
+        self.base_link = chain64._serial_frames[0].name
+        self._info = info
+        self.joint_names: list[str] = list(chain64.get_joint_parameter_names())
+        self.n_joints = len(self.joint_names)
+        self._frame_names: list[str] = [f.name for f in chain64._serial_frames]
+        self._frame_idx = [chain64.frame_to_idx[n] for n in self._frame_names]
+        self._ee_idx = chain64.frame_to_idx[ee_link]
+        lo, hi = chain64.get_joint_limits()
+        self._limits64 = {
+            "lower": torch.tensor(lo, dtype=torch.float64),
+            "upper": torch.tensor(hi, dtype=torch.float64),
+            "velocity": torch.tensor(chain64.get_joint_velocity_limits()[1], dtype=torch.float64),
+            "effort": torch.tensor(chain64.get_joint_effort_limits()[1], dtype=torch.float64),
+        }
+        # fingers: prismatic joints hanging off a link of the chain (not part of the chain)
+        chain_links = set(self._frame_names)
+        self._fingers = [
+            j
+            for j in info.joints.values()
+            if j.type == "prismatic" and j.parent in chain_links and j.child not in chain_links
+        ]
+        if gripper is None:
+            gripper = GripperSpec("parallel") if len(self._fingers) == 2 else GripperSpec("poker")
+        self.gripper = gripper
+        prim_links = self._frame_names + [j.child for j in self._fingers]
+        self._prims64 = [
+            (link, kind, par, T)
+            for link in prim_links
+            for (kind, par, T) in info.collisions.get(link, [])
+        ]
+        self._chains: dict[tuple[torch.dtype, str], pk.SerialChain] = {
+            (torch.float64, "cpu"): chain64
+        }
+        self._set_dtype_device(dtype, torch.device(device))
+
+    # ---- dtype / device -----------------------------------------------------------------
+
+    def _set_dtype_device(self, dtype: torch.dtype, device: torch.device) -> None:
+        self.dtype = dtype
+        self.device = device
+        self.chain = self._chain(dtype, device)
+        lim = {k: v.to(dtype=dtype, device=device) for k, v in self._limits64.items()}
+        self.lower, self.upper = lim["lower"], lim["upper"]
+        self.velocity_limits, self.effort_limits = lim["velocity"], lim["effort"]
+        self.collision_primitives: list[dict[str, Any]] = [
+            {
+                "link": link,
+                "type": kind,
+                "params": dict(par),
+                "T_link_prim": torch.tensor(T, dtype=dtype, device=device),
+            }
+            for (link, kind, par, T) in self._prims64
+        ]
+
+    def _chain(self, dtype: torch.dtype, device: torch.device | str) -> pk.SerialChain:
+        device = torch.device(device)
+        key = (dtype, str(device))
+        ch = self._chains.get(key)
+        if ch is None:
+            ch = copy.deepcopy(self._chains[(torch.float64, "cpu")]).to(dtype=dtype, device=device)
+            self._chains[key] = ch
+        return ch
+
+    def to(
+        self, dtype: torch.dtype | None = None, device: str | torch.device | None = None
+    ) -> Robot:
+        """A robot whose attribute tensors and chain are in ``dtype``/``device`` (self is not
+        modified; chain copies are shared through a cache)."""
+        other = copy.copy(self)
+        other._set_dtype_device(
+            dtype or self.dtype, torch.device(device) if device is not None else self.device
+        )
+        return other
+
+    def __repr__(self) -> str:
+        return (
+            f"Robot(name={self.name!r}, n_joints={self.n_joints}, ee_link={self.ee_link!r}, "
+            f"gripper={self.gripper.kind!r}, dtype={self.dtype}, device={self.device})"
+        )
+
+    # ---- input handling -------------------------------------------------------------------
+
+    def _as_q(self, q: Any, name: str = "q", check_limits: bool = True) -> torch.Tensor:
+        if isinstance(q, torch.Tensor):
+            t = q if q.is_floating_point() else q.to(self.dtype)
+        elif isinstance(q, np.ndarray) and np.issubdtype(q.dtype, np.floating):
+            t = torch.from_numpy(q)
+        else:
+            t = torch.tensor(q, dtype=self.dtype, device=self.device)
+        if t.ndim == 0 or t.shape[-1] != self.n_joints:
+            raise ValueError(
+                f"{name} must have shape (..., {self.n_joints}) (joint positions in rad); "
+                f"got shape {tuple(t.shape)}"
+            )
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} contains NaN or inf")
+        if check_limits:
+            self._warn_limits(t, name)
+        return t
+
+    def _warn_limits(self, q: torch.Tensor, name: str) -> None:
+        lo = self.lower.to(dtype=q.dtype, device=q.device)
+        hi = self.upper.to(dtype=q.dtype, device=q.device)
+        flat = q.reshape(-1, self.n_joints)
+        bad = ((flat < lo - _LIMIT_TOL) | (flat > hi + _LIMIT_TOL)).any(dim=0)
+        if bool(bad.any()):
+            idx = torch.nonzero(bad).flatten().tolist()
+            parts = []
+            for i in idx:
+                col = flat[:, i]
+                parts.append(
+                    f"{self.joint_names[i]} (range [{float(col.min()):.4f}, {float(col.max()):.4f}]"
+                    f" vs limits [{float(lo[i]):.4f}, {float(hi[i]):.4f}])"
+                )
+            warnings.warn(
+                f"{name} outside the joint limits of {self.name}: " + "; ".join(parts),
+                JointLimitWarning,
+                stacklevel=3,
+            )
+
+    @staticmethod
+    def _as_like(x: Any, ref: torch.Tensor, name: str, last: int) -> torch.Tensor:
+        if isinstance(x, torch.Tensor):
+            if x.dtype != ref.dtype or x.device != ref.device:
+                raise ValueError(
+                    f"{name} has dtype {x.dtype} on {x.device} but q has dtype {ref.dtype} on "
+                    f"{ref.device}; convert one of them"
+                )
+            t = x
+        else:
+            t = torch.as_tensor(np.asarray(x, dtype=np.float64)).to(
+                dtype=ref.dtype, device=ref.device
+            )
+        if t.ndim == 0 or t.shape[-1] != last:
+            raise ValueError(f"{name} must have shape (..., {last}); got shape {tuple(t.shape)}")
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} contains NaN or inf")
+        return t
+
+    @staticmethod
+    def _broadcast(q: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Expand q (..., n) and x (..., m) to a common batch shape."""
+        batch = torch.broadcast_shapes(q.shape[:-1], x.shape[:-1])
+        return q.expand(*batch, q.shape[-1]), x.expand(*batch, x.shape[-1])
+
+    # ---- kinematics ----------------------------------------------------------------------
+
+    def _fk_all(self, q: torch.Tensor) -> tuple[torch.Tensor, tuple[int, ...]]:
+        """All frame transforms (num_frames, N, 4, 4) for q (..., n) and the batch shape."""
+        batch = q.shape[:-1]
+        chain = self._chain(q.dtype, q.device)
+        return chain.forward_kinematics_tensor(q.reshape(-1, self.n_joints)), batch
+
+    def _fk_jac_flat(self, qf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        chain = self._chain(qf.dtype, qf.device)
+        J, T = chain.jacobian_tensor(qf, ret_eef_pose=True)
+        return T, J
+
+    def forward_kinematics(self, q: Any) -> torch.Tensor:
+        """Pose of the ee frame in the base frame.
+
+        Args:
+            q: joint positions (..., n_joints) in rad.
+        Returns:
+            (..., 4, 4) homogeneous transforms T_base_ee (metres).
+        """
+        q = self._as_q(q)
+        allT, batch = self._fk_all(q)
+        return allT[self._ee_idx].reshape(*batch, 4, 4)
+
+    def link_poses(self, q: Any, width: Any = None) -> dict[str, torch.Tensor]:
+        """Poses (..., 4, 4) in the base frame of every link of the chain (base ... ee).
+
+        Args:
+            q: joint positions (..., n_joints), rad.
+            width: gripper opening in metres (distance between the pad faces), a float or a
+                tensor broadcastable to q's batch shape. When given and the robot has the two
+                finger joints, the finger links (each at +-width/2 along its joint axis) are
+                added; their collision primitives need them.
+        """
+        q = self._as_q(q)
+        allT, batch = self._fk_all(q)
+        out = {
+            n: allT[i].reshape(*batch, 4, 4)
+            for n, i in zip(self._frame_names, self._frame_idx, strict=True)
+        }
+        if width is not None and self._fingers:
+            w = self._as_width(width, q)
+            d = torch.broadcast_to(w, batch) / 2
+            for j in self._fingers:
+                T_parent = out[j.parent]
+                T0 = torch.tensor(j.T_origin, dtype=q.dtype, device=q.device)
+                axis = torch.tensor(j.axis, dtype=q.dtype, device=q.device)
+                Tj = T0.expand(*batch, 4, 4).clone()
+                Tj[..., :3, 3] = Tj[..., :3, 3] + (T0[:3, :3] @ axis) * d[..., None]
+                out[j.child] = T_parent @ Tj
+        return out
+
+    def forward_kinematics_and_jacobian(
+        self, q: Any, point: Any = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pose and geometric Jacobian from one FK pass (see :meth:`jacobian`).
+
+        Returns:
+            T (..., 4, 4): T_base_ee, or with ``point`` the pose of the frame with the ee's
+            orientation and its origin at that point; J (..., 6, n_joints).
+        """
+        q = self._as_q(q)
+        p = None
+        if point is not None:
+            p = self._as_like(point, q, "point", 3)
+            q, p = self._broadcast(q, p)
+        batch = q.shape[:-1]
+        T, J = self._fk_jac_flat(q.reshape(-1, self.n_joints))
+        T = T.reshape(*batch, 4, 4)
+        J = J.reshape(*batch, 6, self.n_joints)
+        if p is not None:
+            r = (T[..., :3, :3] @ p[..., None])[..., 0]  # the offset in the base frame
+            # v_point = v + w x r  ->  J_v' = J_v + J_w x r, column by column
+            Jw = J[..., 3:, :]
+            Jv = J[..., :3, :] + torch.cross(Jw, r[..., :, None].expand_as(Jw), dim=-2)
+            J = torch.cat([Jv, Jw], dim=-2)
+            T = T.clone()
+            T[..., :3, 3] = T[..., :3, 3] + r
+        return T, J
+
+    def jacobian(self, q: Any, point: Any = None) -> torch.Tensor:
+        """Geometric Jacobian in the base frame, rows ``[v; w]``.
+
+        ``twist = J @ qdot`` with v the linear velocity (m/s) of the ee origin, or of the point
+        ``point`` (..., 3) given in the ee frame (m) and rigidly attached to it, and w the
+        angular velocity (rad/s), both expressed in the base frame.
+
+        Returns:
+            (..., 6, n_joints).
+        """
+        return self.forward_kinematics_and_jacobian(q, point)[1]
+
+    def _ee_jacobian(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(T (..., 4, 4), J_E (..., 6, n)) for a checked q: Jacobian at the ee origin with both
+        row blocks expressed in the ee frame."""
+        batch = q.shape[:-1]
+        T, J = self._fk_jac_flat(q.reshape(-1, self.n_joints))
+        T, J = T.reshape(*batch, 4, 4), J.reshape(*batch, 6, self.n_joints)
+        Rt = T[..., :3, :3].transpose(-1, -2)
+        J_E = torch.cat([Rt @ J[..., :3, :], Rt @ J[..., 3:, :]], dim=-2)
+        return T, J_E
+
+    # ---- wrenches ------------------------------------------------------------------------
+
+    def joint_torques_from_ee_wrench(self, q: Any, w: Any) -> torch.Tensor:
+        """Joint torques (..., n) (N m) balanced by an external wrench at the ee origin.
+
+        ``tau = J^T blockdiag(R, R) w`` with ``w = [force (N); torque (N m)]`` applied BY THE
+        ENVIRONMENT to the end effector at the ee origin, expressed in the ee frame, and J the
+        base-frame geometric Jacobian at the ee origin, R = R_base_ee.
+        """
+        q = self._as_q(q)
+        w = self._as_like(w, q, "w", 6)
+        q, w = self._broadcast(q, w)
+        _, J_E = self._ee_jacobian(q)
+        return (J_E.transpose(-1, -2) @ w[..., None])[..., 0]
+
+    def ee_wrench_from_joint_torques(
+        self,
+        q: Any,
+        tau_ext: Any,
+        damping: float = 1e-6,
+        sigma_threshold: float = 1e-2,
+        cond_threshold: float = 1e3,
+    ) -> torch.Tensor:
+        """External wrench at the ee origin, in the ee frame, from external joint torques.
+
+        Solves ``J_E^T w = tau_ext`` (7 equations, 6 unknowns) in the least-squares sense, with
+        J_E the Jacobian at the ee origin with rows in the ee frame. Through the SVD
+        ``J_E = U S V^T``: ``w = U diag(s / (s^2 + lambda^2)) V^T tau`` where the damping
+        ``lambda^2 = damping * (1 - (s / sigma_threshold)^2)`` acts only on singular values
+        ``s < sigma_threshold`` (exact least squares away from singularities, bounded gain of at
+        most ``1 / (2 sqrt(damping))`` near them).
+
+        Args:
+            q: joint positions (..., n), rad.
+            tau_ext: external joint torques (..., n), N m, with ``tau_ext = J^T w``.
+            damping: lambda^2 at a singular value of zero (units of J^2).
+            sigma_threshold: singular values below it are damped.
+            cond_threshold: an :class:`IllConditionedWarning` is issued when the condition
+                number ``s_max / s_min`` of J_E exceeds it for any element of the batch.
+        Returns:
+            (..., 6) wrench ``[force (N); torque (N m)]`` applied BY THE ENVIRONMENT at the ee
+            origin, expressed in the ee frame.
+        """
+        q = self._as_q(q)
+        tau = self._as_like(tau_ext, q, "tau_ext", self.n_joints)
+        q, tau = self._broadcast(q, tau)
+        _, J_E = self._ee_jacobian(q)
+        U, S, Vh = torch.linalg.svd(J_E, full_matrices=False)  # (...,6,6), (...,6), (...,6,n)
+        cond = S[..., 0] / S[..., -1].clamp_min(torch.finfo(S.dtype).tiny)
+        if bool((cond > cond_threshold).any()):
+            nbad = int((cond > cond_threshold).sum())
+            warnings.warn(
+                f"end-effector Jacobian of {self.name} is ill-conditioned (condition number up "
+                f"to {float(cond.max()):.3g} > {cond_threshold:g} in {nbad} of {cond.numel()} "
+                "configurations): the wrench estimate is damped along the weak directions",
+                IllConditionedWarning,
+                stacklevel=2,
+            )
+        lam2 = damping * (1.0 - (S / sigma_threshold) ** 2).clamp_min(0.0)
+        gain = S / (S * S + lam2)
+        return (U @ (gain * (Vh @ tau[..., None])[..., 0])[..., None])[..., 0]
+
+    # ---- gripper ---------------------------------------------------------------------------
+
+    def _as_width(self, width: Any, ref: torch.Tensor | None = None) -> torch.Tensor:
+        dtype = ref.dtype if ref is not None else self.dtype
+        device = ref.device if ref is not None else self.device
+        if isinstance(width, torch.Tensor):
+            w = width.to(dtype=dtype, device=device) if ref is not None else width
+            if not w.is_floating_point():
+                w = w.to(self.dtype)
+        else:
+            w = torch.tensor(width, dtype=dtype, device=device)
+        if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
+            raise ValueError("width must be finite and >= 0 (gripper opening in metres)")
+        return w
+
+    def finger_pad_points(self, width: Any = None, n: int = 10) -> torch.Tensor:
+        """Contact points of the two finger pads in the ee frame (metres).
+
+        Parallel gripper: two 18 mm x 18 mm square pads in planes parallel to x-z of E, pad 0
+        at ``y = -width/2`` (``panda_rightfinger``, joint2) and pad 1 at ``y = +width/2``
+        (``panda_leftfinger``, joint1), each sampled at the centres of an n x n grid of equal
+        cells, centred on the ee origin (x, z in [-9 mm, 9 mm]).
+
+        Poker: the two faces of the poker's mounting disk (radius ``gripper.disk_radius``,
+        15 mm), face 0 at ``y = -width/2`` and face 1 at ``y = +width/2`` with ``width``
+        defaulting to the disk thickness (10 mm); n*n points per face on a sunflower (Vogel)
+        spiral of equal-area rings filling the disk.
+
+        Args:
+            width: distance between the pads (m): float or tensor (...,). Required for a
+                parallel gripper.
+            n: points per side of the grid (n*n points per pad).
+        Returns:
+            (..., 2, n*n, 3), dtype of ``width`` if it is a floating tensor, else the robot's.
+        """
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"n must be a positive int, got {n!r}")
+        g = self.gripper
+        if width is None:
+            if g.kind == "parallel":
+                raise ValueError(
+                    "width (gripper opening in metres) is required for a parallel gripper"
+                )
+            width = g.disk_thickness
+        w = self._as_width(width)
+        dtype, device = w.dtype, w.device
+        if g.kind == "parallel":
+            c = (
+                torch.arange(n, dtype=dtype, device=device) + 0.5
+            ) / n * g.pad_size - g.pad_size / 2
+            x, z = torch.meshgrid(c, c, indexing="ij")
+            x, z = x.reshape(-1), z.reshape(-1)
+        else:
+            k = torch.arange(n * n, dtype=dtype, device=device)
+            r = g.disk_radius * torch.sqrt((k + 0.5) / (n * n))
+            th = k * (math.pi * (3.0 - math.sqrt(5.0)))
+            x, z = r * torch.cos(th), r * torch.sin(th)
+        half = w[..., None, None] / 2  # (..., 1, 1)
+        sign = torch.tensor([-1.0, 1.0], dtype=dtype, device=device)[:, None]  # (2, 1)
+        y = sign * half  # (..., 2, 1)
+        shape = (*w.shape, 2, n * n)
+        pts = torch.stack([x.expand(shape), torch.broadcast_to(y, shape), z.expand(shape)], dim=-1)
+        return pts
+
+    # ---- sampling / IK ------------------------------------------------------------------------
+
+    def sample_configurations(
+        self, n: int | tuple[int, ...], generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """Joint vectors drawn uniformly within the limits, shape (*n, n_joints), robot dtype."""
+        shape = (n,) if isinstance(n, int) else tuple(n)
+        gdev = generator.device if generator is not None else self.device
+        u = torch.rand(*shape, self.n_joints, generator=generator, dtype=self.dtype, device=gdev)
+        u = u.to(self.device)
+        return self.lower + u * (self.upper - self.lower)
+
+    def inverse_kinematics(
+        self,
+        T_target: Any,
+        q0: Any = None,
+        max_iter: int = 100,
+        tol: float | None = None,
+        n_restarts: int = 15,
+        generator: torch.Generator | None = None,
+        damping: float = 1e-6,
+        max_step: float = 0.5,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Batched damped-least-squares IK for ee poses in the base frame, within joint limits.
+
+        Every target is first iterated from ``q0`` (or the middle of the joint ranges when
+        ``q0`` is None), so that solutions stay continuous with the seed. Targets that do not
+        converge are then retried in parallel from ``n_restarts`` joint vectors drawn uniformly
+        within the limits from ``generator``. Each step is
+        ``dq = J^T (J J^T + lambda^2 I)^-1 e`` with ``e`` the pose error
+        ``[dp; log(R_t R^T)]`` (base frame), ``lambda^2 = damping + 0.01 |e|^2``,
+        scaled so that no joint moves more than ``max_step`` rad, followed by clamping to the
+        joint limits. A start has converged when the position error < tol (m) and the
+        rotation error < tol (rad). Among converged restarts the one closest to the seed is
+        returned; a target that nothing solves gets the smallest-error joint vector found.
+        All batch elements are iterated together (converged ones drop out); there is no
+        Python loop over the batch.
+
+        Args:
+            T_target: (..., 4, 4) target poses T_base_ee.
+            q0: (n,) or (..., n) initial guess (rad), clamped to the limits.
+            max_iter: iterations per phase (converged rows stop early).
+            tol: default 1e-9 for float64, 1e-4 for float32 (m and rad).
+            n_restarts: extra random starts per target.
+            generator: torch.Generator for the random starts (reproducible).
+            damping: base lambda^2 of the DLS step.
+            max_step: largest joint step per iteration (rad).
+        Returns:
+            q (..., n) within the limits, converged (...,) bool.
+        """
+        if isinstance(T_target, torch.Tensor):
+            Tt = T_target if T_target.is_floating_point() else T_target.to(self.dtype)
+        else:
+            Tt = torch.as_tensor(np.asarray(T_target, dtype=np.float64)).to(self.dtype)
+        if Tt.ndim < 2 or Tt.shape[-2:] != (4, 4):
+            raise ValueError(f"T_target must have shape (..., 4, 4); got shape {tuple(Tt.shape)}")
+        if not bool(torch.isfinite(Tt).all()):
+            raise ValueError("T_target contains NaN or inf")
+        dtype, device = Tt.dtype, Tt.device
+        batch = Tt.shape[:-2]
+        N = int(np.prod(batch)) if len(batch) else 1
+        n = self.n_joints
+        if tol is None:
+            tol = 1e-9 if dtype == torch.float64 else 1e-4
+        lo = self.lower.to(dtype=dtype, device=device)
+        hi = self.upper.to(dtype=dtype, device=device)
+        if q0 is None:
+            start0 = ((lo + hi) / 2).expand(N, n)
+        else:
+            # q0 is only a starting guess: it is read in the targets' dtype/device
+            q0t = self._as_q(q0, "q0", check_limits=False).to(dtype=dtype, device=device)
+            start0 = torch.broadcast_to(q0t, (*batch, n)).reshape(N, n)
+            start0 = torch.minimum(torch.maximum(start0, lo), hi)
+        R_ = max(int(n_restarts), 0)
+        # all random starts are drawn up front, so results do not depend on which targets
+        # needed them (reproducible for a given generator state)
+        if R_ > 0:
+            gdev = generator.device if generator is not None else device
+            u = torch.rand(N, R_, n, generator=generator, dtype=dtype, device=gdev).to(device)
+            restarts = lo + u * (hi - lo)
+        Tf = Tt.reshape(N, 4, 4)
+        with torch.no_grad():
+            # phase 1: from q0 for every target (keeps solutions continuous with q0)
+            q, ok, err = self._dls(start0, Tf, lo, hi, tol, max_iter, damping, max_step)
+            failed = torch.nonzero(~ok).flatten()
+            if R_ > 0 and failed.numel() > 0:
+                # phase 2: random restarts, only for the targets phase 1 did not solve
+                F = failed.numel()
+                qr = restarts[failed].reshape(F * R_, n)
+                Tr = Tf[failed][:, None].expand(F, R_, 4, 4).reshape(F * R_, 4, 4)
+                qr, okr, errr = self._dls(qr, Tr, lo, hi, tol, max_iter, damping, max_step)
+                qr, okr, errr = qr.reshape(F, R_, n), okr.reshape(F, R_), errr.reshape(F, R_)
+                dist = (qr - start0[failed][:, None, :]).norm(dim=-1)
+                score = torch.where(okr, dist, errr + 1e6)  # converged first, nearest to q0
+                best = score.argmin(dim=1)
+                rows = torch.arange(F, device=device)
+                q_r, ok_r, err_r = qr[rows, best], okr[rows, best], errr[rows, best]
+                better = ok_r | (err_r < err[failed])
+                q[failed] = torch.where(better[:, None], q_r, q[failed])
+                ok[failed] = ok_r
+        return q.reshape(*batch, n), ok.reshape(batch)
+
+    def _dls(
+        self,
+        q: torch.Tensor,
+        Tf: torch.Tensor,
+        lo: torch.Tensor,
+        hi: torch.Tensor,
+        tol: float,
+        max_iter: int,
+        damping: float,
+        max_step: float,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Clamped damped-least-squares iterations on rows q (M, n) towards Tf (M, 4, 4).
+
+        Converged rows are frozen and dropped from later iterations. Returns q, converged
+        (M,) and the final error norm (M,).
+        """
+        q = q.clone()
+        done = torch.zeros(q.shape[0], dtype=torch.bool, device=q.device)
+        eye6 = torch.eye(6, dtype=q.dtype, device=q.device)
+        for _ in range(max_iter):
+            idx = torch.nonzero(~done).flatten()
+            if idx.numel() == 0:
+                break
+            qa = q[idx]
+            T, J = self._fk_jac_flat(qa)
+            e = pose_error(Tf[idx], T)
+            d = (e[:, :3].norm(dim=-1) < tol) & (e[:, 3:].norm(dim=-1) < tol)
+            done[idx] = d
+            lam2 = damping + 0.01 * (e * e).sum(-1)
+            A = J @ J.transpose(-1, -2) + lam2[:, None, None] * eye6
+            dq = (J.transpose(-1, -2) @ torch.linalg.solve(A, e[..., None]))[..., 0]
+            scale = (max_step / dq.abs().amax(-1).clamp_min(1e-30)).clamp(max=1.0)
+            q_new = torch.minimum(torch.maximum(qa + scale[:, None] * dq, lo), hi)
+            q[idx] = torch.where(d[:, None], qa, q_new)
+        T, _ = self._fk_jac_flat(q)
+        e = pose_error(Tf, T)
+        ep, er = e[:, :3].norm(dim=-1), e[:, 3:].norm(dim=-1)
+        return q, (ep < tol) & (er < tol), ep + er
+
+
+# --------------------------------------------------------------------------------------------
+# loading
+# --------------------------------------------------------------------------------------------
+
+
+def load_robot(
+    name: str | Path = "panda",
+    ee_link: str = "panda_ee",
+    *,
+    dtype: torch.dtype = torch.float64,
+    device: str | torch.device = "cpu",
+) -> Robot:
+    """Load a robot by name (``"panda"``: gripper arm, ``"panda_poker"``: poking arm, from
+    ``robots/``) or from a URDF path (then ``ee_link`` names the end-effector frame).
+
+    Raises:
+        ValueError: unknown name (the message lists the known names) or unknown ee_link.
+        FileNotFoundError: the URDF file does not exist.
+    """
+    if isinstance(name, str) and name in _KNOWN_ROBOTS:
+        fname, spec = _KNOWN_ROBOTS[name]
+        return Robot(
+            robots_dir() / fname, ee_link, name=name, gripper=spec, dtype=dtype, device=device
+        )
+    s = str(name)
+    if isinstance(name, Path) or s.endswith((".urdf", ".xml")) or "/" in s or "\\" in s:
+        path = Path(name)
+        if not path.is_file():
+            raise FileNotFoundError(f"URDF file not found: {path}")
+        return Robot(path, ee_link, dtype=dtype, device=device)
+    raise ValueError(
+        f"unknown robot {name!r}; known robots: {', '.join(known_robots())} (or pass a URDF path)"
+    )
+
+
+class RigArm(NamedTuple):
+    """One arm of the rig: its robot, base pose in the world frame (4, 4), home joints (n,)."""
+
+    robot: Robot
+    T_world_base: torch.Tensor
+    q_home: torch.Tensor
+
+
+@dataclass
+class Table:
+    """The table: a box of ``size`` (3,) metres whose centre has pose ``T_world_table``."""
+
+    size: torch.Tensor
+    T_world_table: torch.Tensor
+
+    @property
+    def top_height(self) -> float:
+        """World z of the table's top face (for an upright table)."""
+        return float(self.T_world_table[2, 3] + self.size[2] / 2)
+
+
+@dataclass
+class Rig:
+    """The dual-arm rig of ``robots/rig.json``.
+
+    arms: ``{"tool": RigArm, "poker": RigArm}``; each unpacks as
+        ``(robot, T_world_base, q_home)``.
+    meeting_point: (3,) world point (m) around which the two held objects meet.
+    table: :class:`Table`.
+    """
+
+    arms: dict[str, RigArm]
+    meeting_point: torch.Tensor
+    table: Table
+    path: Path | None = None
+
+    def T_world_ee(self, arm: str, q: Any) -> torch.Tensor:
+        """World pose (..., 4, 4) of the ee frame of ``arm`` at joints q (..., n)."""
+        robot, T_wb, _ = self.arms[arm]
+        T = robot.forward_kinematics(q)
+        return T_wb.to(dtype=T.dtype, device=T.device) @ T
+
+
+def _matrix(x: Any, shape: tuple[int, ...], field: str) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.shape != shape or not np.isfinite(a).all():
+        raise ValueError(
+            f"rig field {field} must be a finite array of shape {shape}; got {a.shape}"
+        )
+    return a
+
+
+def load_rig(
+    path: str | Path | None = None,
+    *,
+    dtype: torch.dtype = torch.float64,
+    device: str | torch.device = "cpu",
+) -> Rig:
+    """Load the dual-arm rig (default ``robots/rig.json``; schema in ``robots/README.md``).
+
+    URDF paths in the file are relative to the file's folder.
+    """
+    p = Path(path) if path is not None else robots_dir() / "rig.json"
+    if not p.is_file():
+        raise FileNotFoundError(f"rig file not found: {p}")
+    data = json.loads(p.read_text())
+    arms = {}
+    for key, a in data.get("arms", {}).items():
+        urdf = a["urdf"]
+        stem = Path(urdf).stem
+        upath = p.parent / urdf
+        spec = _KNOWN_ROBOTS[stem][1] if stem in _KNOWN_ROBOTS else None
+        robot = Robot(
+            upath, a.get("ee_link", "panda_ee"), name=stem, gripper=spec, dtype=dtype, device=device
+        )
+        T = _matrix(a["T_world_base"], (4, 4), f"arms.{key}.T_world_base")
+        qh = _matrix(a["q_home"], (robot.n_joints,), f"arms.{key}.q_home")
+        arms[key] = RigArm(
+            robot,
+            torch.tensor(T, dtype=dtype, device=device),
+            torch.tensor(qh, dtype=dtype, device=device),
+        )
+    if not arms:
+        raise ValueError(f"rig file {p} has no arms")
+    mp = _matrix(data["meeting_point"], (3,), "meeting_point")
+    t = data["table"]
+    table = Table(
+        torch.tensor(_matrix(t["size"], (3,), "table.size"), dtype=dtype, device=device),
+        torch.tensor(
+            _matrix(t["T_world_table"], (4, 4), "table.T_world_table"), dtype=dtype, device=device
+        ),
+    )
+    return Rig(arms, torch.tensor(mp, dtype=dtype, device=device), table, p)
