@@ -277,11 +277,22 @@ def stack_events(events: list[ContactEvent]) -> ContactEvent:
 
 
 def _object_ref(obj: Any) -> str:
-    for attr in ("source", "path", "mesh_path", "name"):
-        v = getattr(obj, attr, None)
-        if v:
-            return str(v)
-    raise ValueError("cannot save an event whose object has neither a name nor a source path")
+    """How an object is named in a saved event: a built-in name, else its mesh file path."""
+    name = getattr(obj, "name", None)
+    mesh = (getattr(obj, "metadata", None) or {}).get("mesh")
+    try:
+        from .objects import known_objects
+
+        builtin = name in known_objects()
+    except Exception:  # noqa: BLE001 - objects folder missing: fall back to the path
+        builtin = False
+    if builtin and (mesh is None or not Path(str(mesh)).is_absolute()):
+        return str(name)
+    if mesh:
+        return str(Path(str(mesh)).resolve())
+    if name:
+        return str(name)
+    raise ValueError("cannot save an event whose object has neither a name nor a mesh path")
 
 
 def save_events(path: str | Path, event: ContactEvent) -> None:
@@ -341,7 +352,8 @@ def load_events(
 
             obj = load_object(str(data[f"{arm}/object"]))
         series = {
-            k.split("/", 2)[2]: torch.as_tensor(v) for k, v in data.items()
+            k.split("/", 2)[2]: torch.as_tensor(v)
+            for k, v in data.items()
             if k.startswith(f"{arm}/series/")
         }
         t = lambda k: None if k not in data else torch.as_tensor(data[k], dtype=dtype)  # noqa: E731
@@ -364,3 +376,191 @@ def load_events(
         )
     info = json.loads(str(data["info"])) if "info" in data else {}
     return ContactEvent(arms["poker"], arms["tool"], truth, info)
+
+
+# ---------------------------------------------------------------------------------------------
+# the CPFGrasp setup: one arm holds an object in a known grasp, a fixed poker touches it
+# ---------------------------------------------------------------------------------------------
+POKE_FORMAT = "poke"
+
+
+@dataclass
+class PokeTruth:
+    """Ground truth of a poke event (or a batch).
+
+    Attributes:
+        contact_point: ``(..., 3)`` world frame, metres.
+        contact_point_obj: ``(..., 3)`` the same point in the object's mesh frame.
+        contact_force: ``(..., 3)`` world frame, newtons: the force the poker applies to the
+            object.
+        T_ee_obj: ``(..., 4, 4)`` the (known) grasp.
+    """
+
+    contact_point: torch.Tensor
+    contact_point_obj: torch.Tensor
+    contact_force: torch.Tensor
+    T_ee_obj: torch.Tensor
+
+    def __post_init__(self) -> None:
+        _check(self.contact_point, (3,), "contact_point", None)
+        _check(self.contact_point_obj, (3,), "contact_point_obj", None)
+        _check(self.contact_force, (3,), "contact_force", None)
+        _check(self.T_ee_obj, (4, 4), "T_ee_obj", None)
+
+    def __getitem__(self, idx: Any) -> PokeTruth:
+        return PokeTruth(
+            self.contact_point[idx],
+            self.contact_point_obj[idx],
+            self.contact_force[idx],
+            self.T_ee_obj[idx],
+        )
+
+
+@dataclass
+class PokeEvent:
+    """The CPFGrasp experiment: the holding arm's measurement (its ``wrench`` is the fixed
+    force-torque sensor's reading carried into E, with its Sigma_m) and the ground truth.
+
+    Attributes:
+        measurement: :class:`ArmMeasurement` of the holding arm.
+        truth: :class:`PokeTruth` or None.
+        T_world_sensor: optional ``(..., 4, 4)`` pose of the fixed sensor's measurement frame.
+        info: free-form JSON-serialisable metadata.
+    """
+
+    measurement: ArmMeasurement
+    truth: PokeTruth | None = None
+    T_world_sensor: torch.Tensor | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.measurement, ArmMeasurement):
+            raise TypeError(
+                f"PokeEvent.measurement must be an ArmMeasurement, got "
+                f"{type(self.measurement).__name__}"
+            )
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.measurement.batch_shape
+
+    def __len__(self) -> int:
+        if not self.batch_shape:
+            raise TypeError("a single PokeEvent has no len(); it is not a batch")
+        return self.batch_shape[0]
+
+    def __getitem__(self, idx: Any) -> PokeEvent:
+        return PokeEvent(
+            self.measurement[idx],
+            None if self.truth is None else self.truth[idx],
+            None if self.T_world_sensor is None else self.T_world_sensor[idx],
+            dict(self.info),
+        )
+
+
+def stack_poke_events(events: list[PokeEvent]) -> PokeEvent:
+    """Stack single poke events (same object) into one batched event."""
+    if not events:
+        raise ValueError("stack_poke_events needs at least one event")
+    dummy = [ContactEvent(e.measurement, e.measurement) for e in events]
+    meas = stack_events(dummy).tool
+    truths = [e.truth for e in events]
+    truth = None
+    if all(t is not None for t in truths):
+        truth = PokeTruth(
+            *(torch.stack([getattr(t, f.name) for t in truths]) for f in fields(PokeTruth))
+        )
+    sensors = [e.T_world_sensor for e in events]
+    T_s = None if any(s is None for s in sensors) else torch.stack(sensors)
+    return PokeEvent(meas, truth, T_s, dict(events[0].info))
+
+
+def _arm_arrays(prefix: str, m: ArmMeasurement) -> dict[str, np.ndarray]:
+    arrays: dict[str, np.ndarray] = {}
+    for f in fields(m):
+        v = getattr(m, f.name)
+        if f.name == "object":
+            arrays[f"{prefix}/object"] = np.array(_object_ref(v))
+        elif f.name == "series":
+            for k, s in (v or {}).items():
+                arrays[f"{prefix}/series/{k}"] = torch.as_tensor(s).detach().cpu().numpy()
+        elif v is not None:
+            arrays[f"{prefix}/{f.name}"] = v.detach().cpu().numpy()
+    return arrays
+
+
+def save_poke_events(path: str | Path, event: PokeEvent) -> None:
+    """Write a (possibly batched) poke event to ``.npz`` (layout in docs/data_format.md).
+
+    Keys: ``format_version``, ``kind`` = "poke"; ``arm/T_world_ee``, ``arm/wrench``,
+    ``arm/wrench_cov``, ``arm/gripper_width``, ``arm/object``, optionally ``arm/q``,
+    ``arm/tau_ext``, ``arm/series/<name>``; optionally ``T_world_sensor``; optionally
+    ``truth/contact_point``, ``truth/contact_point_obj``, ``truth/contact_force``,
+    ``truth/T_ee_obj``; ``info`` (JSON).
+    """
+    arrays: dict[str, np.ndarray] = {
+        "format_version": np.array(FORMAT_VERSION),
+        "kind": np.array(POKE_FORMAT),
+    }
+    arrays.update(_arm_arrays("arm", event.measurement))
+    if event.T_world_sensor is not None:
+        arrays["T_world_sensor"] = event.T_world_sensor.detach().cpu().numpy()
+    if event.truth is not None:
+        for f in fields(PokeTruth):
+            arrays[f"truth/{f.name}"] = getattr(event.truth, f.name).detach().cpu().numpy()
+    arrays["info"] = np.array(json.dumps(event.info, default=str))
+    np.savez_compressed(Path(path), **arrays)
+
+
+def load_poke_events(
+    path: str | Path, obj: Any = None, dtype: torch.dtype = torch.float64
+) -> PokeEvent:
+    """Read a file written by :func:`save_poke_events` (``obj``: an already loaded model)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"event file not found: {path}")
+    with np.load(path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    version = int(data.get("format_version", -1))
+    if version != FORMAT_VERSION:
+        raise ValueError(f"{path}: format_version {version}, this library reads {FORMAT_VERSION}")
+    if str(data.get("kind", "")) != POKE_FORMAT:
+        raise ValueError(f"{path} is not a poke-event file (kind {str(data.get('kind'))!r})")
+    need = [f"arm/{k}" for k in ("T_world_ee", "wrench", "wrench_cov", "object")]
+    missing = [k for k in need if k not in data]
+    if missing:
+        raise ValueError(f"{path}: missing keys {missing}")
+    if obj is None:
+        from .objects import load_object
+
+        obj = load_object(str(data["arm/object"]))
+    t = lambda k: None if k not in data else torch.as_tensor(data[k], dtype=dtype)  # noqa: E731
+    series = {
+        k.split("/", 2)[2]: torch.as_tensor(v)
+        for k, v in data.items()
+        if k.startswith("arm/series/")
+    }
+    meas = ArmMeasurement(
+        T_world_ee=t("arm/T_world_ee"),
+        wrench=t("arm/wrench"),
+        wrench_cov=t("arm/wrench_cov"),
+        object=obj,
+        gripper_width=t("arm/gripper_width") if "arm/gripper_width" in data else 0.0,
+        q=t("arm/q"),
+        tau_ext=t("arm/tau_ext"),
+        series=series or None,
+    )
+    truth = None
+    if "truth/contact_point" in data:
+        truth = PokeTruth(*(t(f"truth/{f.name}") for f in fields(PokeTruth)))
+    info = json.loads(str(data["info"])) if "info" in data else {}
+    return PokeEvent(meas, truth, t("T_world_sensor"), info)
+
+
+__all__ += [
+    "PokeTruth",
+    "PokeEvent",
+    "stack_poke_events",
+    "save_poke_events",
+    "load_poke_events",
+]

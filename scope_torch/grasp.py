@@ -1,0 +1,52 @@
+"""Grasp validity of in-hand pose hypotheses, batched (shared by SCOPE and the simulator).
+
+The paper's criterion: a pose of the grasped object is valid when some surface point of the moved
+object lies within 1 mm of the gripper-finger centre. The finger centres are the pad centres
+``(0, +-width/2, 0)`` in E; "some surface point within ``tol``" is evaluated exactly as
+``|sdf(centre)| <= tol`` with the object's signed distance field, rather than against a finite
+sample of surface points (which would make the test depend on the sampling density).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from . import geometry as geo
+
+__all__ = ["finger_centres", "grasp_valid", "finger_penetration", "se2_pose"]
+
+
+def finger_centres(width: torch.Tensor | float, dtype=None, device=None) -> torch.Tensor:
+    """``(..., 2, 3)`` pad centres in E for gripper opening(s) ``width (...)`` in metres."""
+    w = torch.as_tensor(width, dtype=dtype or torch.float64, device=device)
+    z = torch.zeros_like(w)
+    return torch.stack((torch.stack((z, -w / 2, z), -1), torch.stack((z, w / 2, z), -1)), -2)
+
+
+def se2_pose(xzt: torch.Tensor, T_ee_obj_nominal: torch.Tensor) -> torch.Tensor:
+    """``T_ee_obj = se2(xzt) @ T_ee_obj_nominal``: an in-hand-plane perturbation of a grasp."""
+    return geo.se2_to_matrix(xzt) @ T_ee_obj_nominal.to(xzt)
+
+
+def grasp_valid(
+    obj: Any, T_ee_obj: torch.Tensor, width: torch.Tensor | float, tol: float = 0.001
+) -> torch.Tensor:
+    """``(...)`` bool: both pad centres lie within ``tol`` of the object's surface.
+
+    ``T_ee_obj (..., 4, 4)``, ``width`` broadcastable to ``(...)``.
+    """
+    c = finger_centres(width, T_ee_obj.dtype, T_ee_obj.device)  # (w..., 2, 3)
+    c_obj = geo.transform_points(geo.invert(T_ee_obj), c)
+    d, _ = obj.sdf(c_obj)
+    return (d.abs() <= tol).all(-1)
+
+
+def finger_penetration(
+    obj: Any, T_ee_obj: torch.Tensor, pad_points_ee: torch.Tensor
+) -> torch.Tensor:
+    """``(...)`` deepest penetration (m, >= 0) of the finger-pad points into the object."""
+    p_obj = geo.transform_points(geo.invert(T_ee_obj), pad_points_ee.to(T_ee_obj))
+    d, _ = obj.sdf(p_obj)
+    return (-d).clamp(min=0).amax(-1)

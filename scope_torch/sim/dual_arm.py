@@ -1,0 +1,839 @@
+"""The SCOPE dual-arm rig: a poking arm touches a tool held (with an unknown grasp) by the other.
+
+Per event (see docs/sim.md for the full story):
+
+1. true in-hand poses of both objects, rejection-sampled in the hand plane within the paper's
+   uncertainty (tool: +-3 cm, +-45 deg; poker: +-1 cm, +-3 deg, plus a ~1 mm / 0.3 deg SE(3)
+   calibration error out of the hand-plane model), subject to grasp validity, no finger
+   penetration and no overlap with the gripper;
+2. the tool hand's world pose near the rig's meeting point (a facing orientation, randomly
+   rolled about the approach axis and tilted);
+3. a batch of contact candidates: a point of the tool's surface outside the fingers' region, a
+   point of the poker's tip whose normal is within ``max_tilt`` of the poker axis, turned so the
+   two outward normals are opposite, with a random roll about the normal; the poker's hand pose
+   follows, ``T_world_ee_poker = T_world_obj_poker @ inv(T_ee_obj_poker)``; candidates are kept
+   when the objects do not overlap elsewhere, neither object enters the other's gripper, the
+   poker hand approaches from its own side, both hands are reached by IK within the joint
+   limits, and the arms collide neither with each other nor with the table;
+4. a push inside the friction cone (mu_sim 0.3 < the estimator's 0.4), 2-8 N; equal and opposite
+   forces at the contact carried to each hand frame, joint torques ``tau = J^T w``;
+5. sensor time series (ATI on the poking arm, Franka joint torques -> wrench on the holding arm)
+   and the paper's Sigma_m calibration on the steady window.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+import torch
+
+from .. import geometry as geo
+from ..events import ArmMeasurement, ContactEvent, GroundTruth, stack_events
+from . import noise as nz
+from ._common import (
+    Arm,
+    SimulationError,
+    event_generator,
+    load_rig_cached,
+    random_rotation_small,
+    resolve_object,
+    rig_arms,
+    rot_z,
+    single_thread,
+    solve_ik,
+    uniform,
+)
+from .collision import ArmGeometry, collision_report
+from .gripper import keepout_from_robot
+from .placement import (
+    draw_stratified,
+    friction_cone_force,
+    normal_strata,
+    overlap,
+    place_poker,
+    reachable_contact_points,
+    sample_in_hand_pose,
+    tip_points,
+)
+
+__all__ = ["DualArmConfig", "sample_dual_arm_event", "sample_dual_arm_events"]
+
+
+@dataclass(frozen=True)
+class DualArmConfig:
+    """Options of the dual-arm sampler (SI units, angles in radians).
+
+    In-hand poses:
+        tool_spread, poker_spread: half-widths [x, z, theta] of the uniform hand-plane box the
+            true poses are drawn from (paper: tool 3 cm / 45 deg, poker 1 cm; a few degrees).
+        poker_calibration, tool_calibration: (translation std m, rotation std rad) of an extra
+            SE(3) error ``T_cal`` (per axis, Gaussian): ``T_ee_obj = T_cal se2(xzt) T_nominal``.
+            It is outside the estimator's SE(2) model, like the paper's calibration error.
+        grasp_tol: pad centre to surface distance of a valid grasp (paper: 1 mm).
+        max_finger_penetration: deepest pad point inside the object (m).
+        pose_batch, max_pose_batches: rejection sampling batch size and number of batches.
+    Contact:
+        mu: friction coefficient of the simulated push (below the estimator's 0.4).
+        force_range: contact force magnitude range (N).
+        max_tilt: largest angle between the poker's axis and its contact normal.
+        max_penetration: deepest point of either object inside the other (m, SDF).
+        finger_clearance: tool contacts stay this far outside the finger column (m).
+        contact_sampling: how tool contact candidates are drawn: "normal" (default: one of
+            the six groups of surface points by dominant normal direction in the object frame,
+            then a point of it, so small features such as the wrench's jaw and the end faces
+            are not drowned by the large faces) or "area" (uniform over the surface samples).
+        contact_batch: contact candidates drawn per try.
+    Hands and arms:
+        hand_jitter: half-width of the uniform box around the meeting point for the tool hand (m).
+        hand_roll: roll of the tool hand about its approach axis, uniform in +-hand_roll.
+        hand_tilt: extra tilt of the tool hand, uniform axis, angle uniform in [0, hand_tilt].
+        approach_cone: the poking hand's approach axis must be within this angle of the
+            direction from its shoulder to the hand.
+        ik_per_try: geometric survivors per try sent to IK; ik_starts: IK starts per target.
+        arm_clearance: clearance between the two arms (m).
+        max_tries: tries per event (each: one tool hand pose and contact_batch contacts).
+    Signals:
+        window: :class:`~scope_torch.sim.noise.WindowConfig` (its fields ``n_steady``,
+            ``n_ramp``, ``n_contact``, ``rate_hz``, ``reduce`` are accepted as options too).
+        cov: "diag" (the paper: per-axis variances in E) or "full" (the exact 6x6 covariance of
+            the white noise in E: the sensor-frame variances carried through the wrench
+            adjoint for the ATI, the full steady-window sample covariance for the Franka).
+        rig: path of a rig JSON (None: robots/rig.json).
+    """
+
+    tool_spread: tuple[float, float, float] = (0.03, 0.03, math.radians(45.0))
+    poker_spread: tuple[float, float, float] = (0.01, 0.01, math.radians(3.0))
+    poker_calibration: tuple[float, float] = (0.0006, math.radians(0.3))
+    tool_calibration: tuple[float, float] = (0.0, 0.0)
+    grasp_tol: float = 1e-3
+    max_finger_penetration: float = 2e-4
+    pose_batch: int = 256
+    max_pose_batches: int = 40
+    mu: float = 0.3
+    force_range: tuple[float, float] = (2.0, 8.0)
+    max_tilt: float = math.radians(60.0)
+    max_penetration: float = 5e-4
+    finger_clearance: float = 0.003
+    contact_sampling: str = "normal"
+    contact_batch: int = 64
+    hand_jitter: float = 0.03
+    hand_roll: float = math.radians(90.0)
+    hand_tilt: float = math.radians(20.0)
+    approach_cone: float = math.radians(80.0)
+    ik_per_try: int = 4
+    ik_starts: int = 4
+    arm_clearance: float = 0.005
+    max_tries: int = 20
+    window: nz.WindowConfig = field(default_factory=nz.WindowConfig)
+    cov: str = "diag"
+    rig: str | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("tool_spread", "poker_spread"):
+            v = tuple(float(x) for x in getattr(self, name))
+            if len(v) != 3 or any(x < 0 or not math.isfinite(x) for x in v):
+                raise ValueError(f"{name} must be three non-negative numbers [x, z, theta]")
+            object.__setattr__(self, name, v)
+        lo, hi = (float(x) for x in self.force_range)
+        if not 0 < lo <= hi:
+            raise ValueError(f"force_range must satisfy 0 < low <= high, got {self.force_range}")
+        if not 0 <= self.mu:
+            raise ValueError("mu must be >= 0")
+        if not 0 < self.max_tilt <= math.pi:
+            raise ValueError("max_tilt must be in (0, pi]")
+        if not 0 < self.approach_cone <= math.pi:
+            raise ValueError("approach_cone must be in (0, pi]")
+        if self.max_penetration < 0 or self.max_finger_penetration < 0:
+            raise ValueError("penetration tolerances must be >= 0")
+        for name in (
+            "max_tries",
+            "contact_batch",
+            "ik_per_try",
+            "ik_starts",
+            "pose_batch",
+            "max_pose_batches",
+        ):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1")
+        if self.cov not in ("diag", "full"):
+            raise ValueError(f"cov must be 'diag' or 'full', got {self.cov!r}")
+        if self.contact_sampling not in ("normal", "area"):
+            raise ValueError("contact_sampling must be 'normal' or 'area'")
+
+
+_WINDOW_FIELDS = {f.name for f in fields(nz.WindowConfig)}
+
+
+def make_config(cls, config, options: dict[str, Any]):
+    """``config`` (or the defaults) with ``options`` applied; WindowConfig fields go to window."""
+    cfg = config if config is not None else cls()
+    if not isinstance(cfg, cls):
+        raise TypeError(f"config must be a {cls.__name__}, got {type(cfg).__name__}")
+    known = {f.name for f in fields(cls)}
+    win_opts = {k: options.pop(k) for k in list(options) if k in _WINDOW_FIELDS}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise TypeError(
+            f"unknown option(s) {unknown} for {cls.__name__}; known: "
+            f"{sorted(known | _WINDOW_FIELDS)}"
+        )
+    cfg = replace(cfg, **options)
+    if win_opts:
+        cfg = replace(cfg, window=replace(cfg.window, **win_opts))
+    return cfg
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, torch.Tensor):
+        return x.tolist()
+    return x
+
+
+# ---------------------------------------------------------------------------------------------
+# shared context of one sampler call
+# ---------------------------------------------------------------------------------------------
+class _Context:
+    def __init__(self, tool, poker, noise: nz.SensorNoise, cfg: DualArmConfig):
+        self.cfg = cfg
+        self.noise = noise
+        self.tool = resolve_object(tool, "tool")
+        self.poker = resolve_object(poker, "poker")
+        self.rig = load_rig_cached(cfg.rig)
+        self.arms: dict[str, Arm] = rig_arms(self.rig)
+        self.width = {"tool": self.tool.grasp_width, "poker": self.poker.grasp_width}
+        self.pads = {}
+        self.keepout = {}
+        self.geometry = {}
+        self.fingers = {}
+        for k in ("tool", "poker"):
+            robot = self.arms[k].robot
+            # a parallel gripper's pads and hardware bound the grasp; the poker is rigidly
+            # mounted (its disk is the paper's stand-in for a grasp), so only the paper's
+            # validity test applies to it
+            self.fingers[k] = getattr(getattr(robot, "gripper", None), "kind", "") == "parallel"
+            pads = None
+            if self.fingers[k]:
+                pads = robot.finger_pad_points(self.width[k]).reshape(-1, 3).to(torch.float64)
+            self.pads[k] = pads
+            self.keepout[k] = keepout_from_robot(robot, self.width[k], self.arms[k].q_home)
+            self.geometry[k] = ArmGeometry(self.arms[k], self.width[k])
+        self.keepout_samples = {k: self.keepout[k].surface_samples() for k in self.keepout}
+        self.tip_idx, self.tip_tilt = tip_points(self.poker, cfg.max_tilt)
+        if len(self.tip_idx) == 0:
+            raise ValueError(
+                f"the poker {self.poker.name!r} has no contact-region point whose normal is "
+                f"within max_tilt = {math.degrees(cfg.max_tilt):.1f} deg of its axis"
+            )
+        self.meeting = self.rig.meeting_point.to(torch.float64)
+        table = getattr(self.rig, "table", None)
+        self.table_top = None if table is None else float(table.top_height)
+        # nominal tool hand pose: the rig's home pose of the tool arm (facing the poking arm,
+        # next to the meeting point)
+        T_home = self.arms["tool"].T_world_base @ self.arms["tool"].robot.forward_kinematics(
+            self.arms["tool"].q_home
+        )
+        self.R_tool_nominal = T_home[:3, :3]
+        self.p_tool_nominal = T_home[:3, 3]
+        self.shoulder = {
+            k: (a.T_world_base @ torch.tensor([0.0, 0.0, 0.333, 1.0], dtype=torch.float64))[:3]
+            for k, a in self.arms.items()
+        }
+        self.tool_pts = self.tool.surface_points.to(torch.float64)
+        self.tool_nrm = self.tool.surface_normals.to(torch.float64)
+        self.poker_pts = self.poker.surface_points.to(torch.float64)
+        self.poker_nrm = self.poker.surface_normals.to(torch.float64)
+
+
+# ---------------------------------------------------------------------------------------------
+# one event's plan
+# ---------------------------------------------------------------------------------------------
+class _Plan:
+    def __init__(self, ctx: _Context, seed: int, index: int):
+        cfg = ctx.cfg
+        self.ctx = ctx
+        self.index = index
+        self.gen = event_generator(seed, index)
+        self.stats: Counter = Counter()
+        self.tool_pose = sample_in_hand_pose(
+            ctx.tool,
+            self.gen,
+            cfg.tool_spread,
+            ctx.width["tool"],
+            ctx.pads["tool"],
+            ctx.keepout["tool"] if ctx.fingers["tool"] else None,
+            cfg.tool_calibration,
+            cfg.grasp_tol,
+            cfg.max_finger_penetration,
+            cfg.pose_batch,
+            cfg.max_pose_batches,
+            "tool",
+        )
+        self.poker_pose = sample_in_hand_pose(
+            ctx.poker,
+            self.gen,
+            cfg.poker_spread,
+            ctx.width["poker"],
+            ctx.pads["poker"],
+            ctx.keepout["poker"] if ctx.fingers["poker"] else None,
+            cfg.poker_calibration,
+            cfg.grasp_tol,
+            cfg.max_finger_penetration,
+            cfg.pose_batch,
+            cfg.max_pose_batches,
+            "poker",
+        )
+        self.allowed = reachable_contact_points(
+            ctx.tool, self.tool_pose.T_ee_obj, ctx.width["tool"], cfg.finger_clearance
+        )
+        if len(self.allowed) == 0:
+            raise SimulationError(
+                f"no surface point of the tool {ctx.tool.name!r} lies outside the fingers' "
+                "region at the sampled grasp"
+            )
+        self.strata = normal_strata(ctx.tool_nrm, self.allowed)
+        self.tries = 0
+        self.done = None
+
+    def propose(self) -> dict[str, torch.Tensor] | None:
+        """One try: a tool hand pose and a batch of contacts; the geometric survivors."""
+        ctx, cfg, g = self.ctx, self.ctx.cfg, self.gen
+        self.tries += 1
+        K = cfg.contact_batch
+        # tool hand pose near the meeting point
+        p = ctx.p_tool_nominal + uniform(g, (3,), -cfg.hand_jitter, cfg.hand_jitter)
+        roll = uniform(g, (), -cfg.hand_roll, cfg.hand_roll)
+        R = ctx.R_tool_nominal @ rot_z(roll) @ random_rotation_small(g, (), cfg.hand_tilt)
+        T_w_te = geo.make_transform(R, p)
+        T_w_to = T_w_te @ self.tool_pose.T_ee_obj
+        T_pe_po = self.poker_pose.T_ee_obj
+        # contact candidates
+        if cfg.contact_sampling == "area":
+            it = self.allowed[torch.randint(len(self.allowed), (K,), generator=g)]
+        else:
+            it = draw_stratified(g, self.strata, K)
+        ip = ctx.tip_idx[torch.randint(len(ctx.tip_idx), (K,), generator=g)]
+        psi = uniform(g, (K,), 0.0, 2 * math.pi)
+        c_w = geo.transform_points(T_w_to, ctx.tool_pts[it])
+        n_w = geo.transform_vectors(T_w_to, ctx.tool_nrm[it])
+        T_w_po = place_poker(c_w, n_w, ctx.poker_pts[ip], ctx.poker_nrm[ip], psi)
+        T_w_pe = T_w_po @ geo.invert(T_pe_po)
+        force = friction_cone_force(g, n_w, cfg.mu, cfg.force_range)
+        # the checks run in draw order, a chunk at a time, until ik_per_try candidates pass
+        found: list[torch.Tensor] = []
+        n_found = 0
+        for start in range(0, K, 16):
+            sel = torch.arange(start, min(start + 16, K))
+            self.stats["contacts_drawn"] += len(sel)
+            good = self._check(sel, T_w_te, T_w_to, T_w_po, T_w_pe)
+            self.stats["contacts_geometric_ok"] += len(good)
+            found.append(good)
+            n_found += len(good)
+            if n_found >= cfg.ik_per_try:
+                break
+        idx = torch.cat(found)[: cfg.ik_per_try]
+        if len(idx) == 0:
+            return None
+        return {
+            "T_w_te": T_w_te,
+            "T_w_pe": T_w_pe[idx],
+            "it": it[idx],
+            "ip": ip[idx],
+            "force": force[idx],
+            "c_w": c_w[idx],
+            "n_w": n_w[idx],
+        }
+
+    def _check(self, sel, T_w_te, T_w_to, T_w_po, T_w_pe) -> torch.Tensor:
+        """The candidates among ``sel`` that pass the geometric checks (in order)."""
+        ctx, cfg = self.ctx, self.ctx.cfg
+        # 1. the poking hand approaches from its own side
+        z_p = T_w_pe[sel, :3, 2]
+        u = T_w_pe[sel, :3, 3] - ctx.shoulder["poker"]
+        u = u / u.norm(dim=-1, keepdim=True)
+        ok = (z_p * u).sum(-1) >= math.cos(cfg.approach_cone)
+        self.stats["rejected_approach"] += int((~ok).sum())
+        sel = sel[ok]
+        if not len(sel):
+            return sel
+        # 2. no overlap of the objects away from the contact (both ways, SDF)
+        pk_w = geo.transform_points(T_w_po[sel], ctx.poker_pts)  # (S, Np, 3)
+        tl_w = geo.transform_points(T_w_to, ctx.tool_pts).expand(len(sel), -1, -1)
+        pen = torch.maximum(overlap(ctx.tool, T_w_to, pk_w), overlap(ctx.poker, T_w_po[sel], tl_w))
+        bad = pen > cfg.max_penetration
+        self.stats["rejected_penetration"] += int(bad.sum())
+        keep = ~bad
+        sel, pk_w, tl_w = sel[keep], pk_w[keep], tl_w[keep]
+        if not len(sel):
+            return sel
+        # 3. neither object (nor hand) inside the other's hand hardware
+        T_te_w = geo.invert(T_w_te)
+        T_pe_w = geo.invert(T_w_pe[sel])
+        ko_t, ko_p = ctx.keepout["tool"], ctx.keepout["poker"]
+        hit = ko_t.inside(geo.transform_points(T_te_w, pk_w), shrink=-1e-3).any(-1)
+        hit |= ko_p.inside(geo.transform_points(T_pe_w, tl_w), shrink=-1e-3).any(-1)
+        ks_p = geo.transform_points(T_w_pe[sel], ctx.keepout_samples["poker"])
+        hit |= ko_t.inside(geo.transform_points(T_te_w, ks_p), -0.003).any(-1)
+        ks_t = geo.transform_points(T_w_te, ctx.keepout_samples["tool"])
+        hit |= ko_p.inside(geo.transform_points(T_pe_w, ks_t), -0.003).any(-1)
+        self.stats["rejected_gripper"] += int(hit.sum())
+        return sel[~hit]
+
+    def ik_starts(self, arm: Arm, m: int) -> torch.Tensor:
+        """``(m, S, 7)`` IK starts: home, then random joint vectors from this event's stream."""
+        S = self.ctx.cfg.ik_starts
+        lo, hi = arm.robot.lower.double(), arm.robot.upper.double()
+        home = arm.q_home.to(torch.float64).expand(m, 1, -1)
+        if S == 1:
+            return home.clone()
+        rnd = lo + torch.rand(m, S - 1, len(lo), generator=self.gen, dtype=torch.float64) * (
+            hi - lo
+        )
+        return torch.cat((home, rnd), 1)
+
+
+def _solve_round(ctx: _Context, plans: list[_Plan], props: list[dict]) -> None:
+    """Batched IK and arm collision checks for the proposals of one round."""
+    cfg = ctx.cfg
+    arms = ctx.arms
+    # tool arm: one target per plan
+    T_t = torch.stack([p["T_w_te"] for p in props])
+    starts_t = torch.stack([pl.ik_starts(arms["tool"], 1)[0] for pl in plans])
+    q_t, ok_t = solve_ik(arms["tool"], T_t, starts_t)
+    # poking arm: the candidates of the plans whose tool IK succeeded
+    rows, T_p, st_p = [], [], []
+    for i, (pl, pr) in enumerate(zip(plans, props, strict=True)):
+        pl.stats["ik_tool_attempts"] += 1
+        if not bool(ok_t[i]):
+            pl.stats["ik_tool_failed"] += 1
+            continue
+        m = len(pr["T_w_pe"])
+        rows += [(i, j) for j in range(m)]
+        T_p.append(pr["T_w_pe"])
+        st_p.append(pl.ik_starts(arms["poker"], m))
+    if not rows:
+        return
+    q_p, ok_p = solve_ik(arms["poker"], torch.cat(T_p), torch.cat(st_p))
+    for (i, _), ok in zip(rows, ok_p.tolist(), strict=True):
+        plans[i].stats["ik_poker_attempts"] += 1
+        plans[i].stats["ik_poker_failed"] += int(not ok)
+    # whole-arm collisions for the IK survivors: each event's first survivor first, then its
+    # next one where that collides, ...
+    queue: dict[int, list[int]] = {}
+    for r, ok in enumerate(ok_p.tolist()):
+        if ok:
+            queue.setdefault(rows[r][0], []).append(r)
+    while queue:
+        sel = [q[0] for q in queue.values()]
+        ii = torch.tensor([rows[r][0] for r in sel])
+        tool_pts, poker_pts = [], []
+        for r in sel:
+            i, j = rows[r]
+            pl, pr = plans[i], props[i]
+            T_w_te = arms["tool"].T_world_base @ arms["tool"].robot.forward_kinematics(q_t[i])
+            tool_pts.append(geo.transform_points(T_w_te @ pl.tool_pose.T_ee_obj, ctx.tool_pts))
+            T_w_pe = pr["T_w_pe"][j]
+            poker_pts.append(geo.transform_points(T_w_pe @ pl.poker_pose.T_ee_obj, ctx.poker_pts))
+        rep = collision_report(
+            ctx.geometry["tool"],
+            q_t[ii],
+            ctx.geometry["poker"],
+            q_p[torch.tensor(sel)],
+            torch.stack(tool_pts),
+            torch.stack(poker_pts),
+            ctx.table_top,
+            cfg.arm_clearance,
+        )
+        for k, r in enumerate(sel):
+            i, j = rows[r]
+            reasons = [name for name, b in rep.items() if bool(b[k])]
+            if reasons:
+                plans[i].stats[f"rejected_{reasons[0]}"] += 1
+                queue[i].pop(0)
+                if not queue[i]:
+                    del queue[i]
+            else:
+                plans[i].done = (props[i], j, q_t[i], q_p[r])
+                del queue[i]
+
+
+def _build_event(ctx: _Context, pl: _Plan) -> ContactEvent:
+    cfg, noise, win = ctx.cfg, ctx.noise, ctx.cfg.window
+    prop, j, q_t, q_p = pl.done
+    g = pl.gen
+    arms = ctx.arms
+    T_w_te = arms["tool"].T_world_base @ arms["tool"].robot.forward_kinematics(q_t)
+    T_w_pe = arms["poker"].T_world_base @ arms["poker"].robot.forward_kinematics(q_p)
+    T_te_to = pl.tool_pose.T_ee_obj
+    T_pe_po = pl.poker_pose.T_ee_obj
+    it, ip = int(prop["it"][j]), int(prop["ip"][j])
+    c_w = geo.transform_points(T_w_te @ T_te_to, ctx.tool_pts[it][None])[0]
+    f_w = prop["force"][j]
+    zero = torch.zeros(3, dtype=torch.float64)
+    eye = torch.eye(3, dtype=torch.float64)
+    T_w_c = geo.make_transform(eye, c_w)
+    w_tool = geo.transform_wrench(geo.invert(T_w_te) @ T_w_c, torch.cat((f_w, zero)))
+    w_poker = geo.transform_wrench(geo.invert(T_w_pe) @ T_w_c, torch.cat((-f_w, zero)))
+    tau_tool = arms["tool"].robot.joint_torques_from_ee_wrench(q_t, w_tool)
+    tau_poker = arms["poker"].robot.joint_torques_from_ee_wrench(q_p, w_poker)
+    sample_index = None
+    if win.reduce == "sample":
+        a, b = win.contact
+        sample_index = int(torch.randint(a, b, (), generator=g))
+    m_tool = franka_measurement(
+        arms["tool"],
+        q_t,
+        T_w_te,
+        tau_tool,
+        win,
+        noise,
+        g,
+        cfg.cov,
+        sample_index,
+        ctx.tool,
+        ctx.width["tool"],
+    )
+    m_poker = ati_measurement(
+        arms["poker"],
+        q_p,
+        T_w_pe,
+        w_poker,
+        tau_poker,
+        win,
+        noise,
+        g,
+        cfg.cov,
+        sample_index,
+        ctx.poker,
+        ctx.width["poker"],
+    )
+    truth = GroundTruth({"poker": T_pe_po.clone(), "tool": T_te_to.clone()}, c_w, f_w.clone())
+    st = pl.stats
+    n_tool = geo.transform_vectors(T_w_te @ T_te_to, ctx.tool_nrm[it])
+    n_pk = geo.transform_vectors(T_w_pe @ T_pe_po, ctx.poker_nrm[ip])
+    axis = (T_w_pe @ T_pe_po)[:3, :3] @ ctx.poker.T_ee_obj_nominal[2, :3].to(torch.float64)
+    info = {
+        "sampler": "dual_arm",
+        "index": pl.index,
+        "tool_xzt": pl.tool_pose.xzt.tolist(),
+        "poker_xzt": pl.poker_pose.xzt.tolist(),
+        "tool_point_index": it,
+        "poker_point_index": ip,
+        "contact_point_tool": ctx.tool_pts[it].tolist(),
+        "contact_point_poker": ctx.poker_pts[ip].tolist(),
+        "force_N": float(f_w.norm()),
+        "cone_angle_deg": math.degrees(
+            math.acos(max(-1.0, min(1.0, float(-(f_w / f_w.norm()) @ n_tool))))
+        ),
+        "normal_mismatch_deg": math.degrees(
+            math.acos(max(-1.0, min(1.0, float(-(n_tool @ n_pk)))))
+        ),
+        "poker_tilt_deg": math.degrees(math.acos(max(-1.0, min(1.0, float(-(axis @ n_tool)))))),
+        "tries": pl.tries,
+        "grasp_acceptance": {
+            "tool": pl.tool_pose.acceptance,
+            "poker": pl.poker_pose.acceptance,
+        },
+        "stats": {
+            **dict(st),
+            "grasp_drawn_tool": pl.tool_pose.drawn,
+            "grasp_accepted_tool": pl.tool_pose.accepted,
+            "grasp_drawn_poker": pl.poker_pose.drawn,
+            "grasp_accepted_poker": pl.poker_pose.accepted,
+        },
+    }
+    return ContactEvent(m_poker, m_tool, truth, info)
+
+
+# ---------------------------------------------------------------------------------------------
+# sensors
+# ---------------------------------------------------------------------------------------------
+def _series_common(win: nz.WindowConfig) -> dict[str, torch.Tensor]:
+    return {
+        "t": torch.arange(win.length, dtype=torch.float64) / win.rate_hz,
+        "steady": torch.tensor(win.steady),
+        "contact": torch.tensor(win.contact),
+    }
+
+
+def franka_measurement(
+    arm: Arm,
+    q,
+    T_w_ee,
+    tau_true,
+    win,
+    noise: nz.SensorNoise,
+    g,
+    cov: str,
+    sample_index,
+    obj,
+    width,
+) -> ArmMeasurement:
+    """The holding arm: noisy external joint torques -> wrench estimate in E, calibrated."""
+    tau_series = nz.simulate_joint_torques(tau_true, win, noise, g)  # (T, 7)
+    w_series = tau_series @ wrench_map(arm, q).T  # (T, 6)
+    bias, var, Sigma = nz.calibrate(w_series, win, noise.floor_var)
+    if cov == "full":
+        a, b = win.steady
+        d = w_series[a:b] - bias
+        Sigma = d.T @ d / (b - a - 1) + torch.diag(noise.floor_var)
+        Sigma = 0.5 * (Sigma + Sigma.T)
+    wrench = nz.reduce_window(w_series, bias, win, sample_index)
+    tau_bias = tau_series[win.steady[0] : win.steady[1]].mean(0)
+    tau_ext = nz.reduce_window(tau_series, tau_bias, win, sample_index)
+    series = _series_common(win)
+    series.update({"wrench": w_series, "tau": tau_series, "bias": bias})
+    if sample_index is not None:
+        series["sample_index"] = torch.tensor(sample_index)
+    return ArmMeasurement(
+        T_world_ee=T_w_ee,
+        wrench=wrench,
+        wrench_cov=Sigma,
+        object=obj,
+        gripper_width=float(width),
+        q=q.clone(),
+        tau_ext=tau_ext,
+        series=series,
+    )
+
+
+def wrench_map(arm: Arm, q: torch.Tensor) -> torch.Tensor:
+    """``(6, 7)`` the Franka-style estimate ``w_E = P tau_ext`` at ``q`` (the robot's damped
+    pseudo-inverse of ``J_E^T``, linear in tau for a fixed q), built column by column."""
+    eye = torch.eye(len(q), dtype=torch.float64)
+    return arm.robot.ee_wrench_from_joint_torques(q.expand(len(q), -1), eye).T
+
+
+def sensor_frame(arm: Arm, q) -> torch.Tensor:
+    """``T_ee_sensor``: the F/T sensor's measurement frame in E (identity if the robot has no
+    ``ft_sensor`` link)."""
+    poses = arm.robot.link_poses(q)
+    if "ft_sensor" not in poses:
+        return torch.eye(4, dtype=torch.float64)
+    return geo.invert(arm.robot.forward_kinematics(q)) @ poses["ft_sensor"]
+
+
+def ati_measurement(
+    arm: Arm,
+    q,
+    T_w_ee,
+    w_true_ee,
+    tau_true,
+    win,
+    noise: nz.SensorNoise,
+    g,
+    cov: str,
+    sample_index,
+    obj,
+    width,
+) -> ArmMeasurement:
+    """The poking arm: ATI wrench in its sensor frame, mapped to E, calibrated there."""
+    T_e_s = sensor_frame(arm, q)
+    w_s = geo.transform_wrench(geo.invert(T_e_s), w_true_ee)
+    s_series = nz.simulate_ft(w_s, win, noise, g)  # (T, 6) in the sensor frame
+    w_series = geo.transform_wrench(T_e_s, s_series)
+    bias, var, Sigma = nz.calibrate(w_series, win, noise.floor_var)
+    if cov == "full":
+        _, var_s, _ = nz.calibrate(s_series, win, noise.floor_var)
+        A = geo.wrench_adjoint(T_e_s)
+        Sigma = A @ torch.diag(var_s) @ A.T + torch.diag(noise.floor_var)
+        Sigma = 0.5 * (Sigma + Sigma.T)
+    wrench = nz.reduce_window(w_series, bias, win, sample_index)
+    # the Franka's own joint torques of the poking arm (not used for its wrench)
+    tau_series = nz.simulate_joint_torques(tau_true, win, noise, g)
+    tau_bias = tau_series[win.steady[0] : win.steady[1]].mean(0)
+    tau_ext = nz.reduce_window(tau_series, tau_bias, win, sample_index)
+    series = _series_common(win)
+    series.update(
+        {
+            "wrench": w_series,
+            "wrench_sensor": s_series,
+            "T_ee_sensor": T_e_s,
+            "bias": bias,
+            "tau": tau_series,
+        }
+    )
+    if sample_index is not None:
+        series["sample_index"] = torch.tensor(sample_index)
+    return ArmMeasurement(
+        T_world_ee=T_w_ee,
+        wrench=wrench,
+        wrench_cov=Sigma,
+        object=obj,
+        gripper_width=float(width),
+        q=q.clone(),
+        tau_ext=tau_ext,
+        series=series,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# public API
+# ---------------------------------------------------------------------------------------------
+def _run(n: int, tool, poker, seed: int, noise, config, options) -> list[ContactEvent]:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if noise is None:
+        noise = nz.SensorNoise()
+    if not isinstance(noise, nz.SensorNoise):
+        raise TypeError(f"noise must be a SensorNoise, got {type(noise).__name__}")
+    cfg = make_config(DualArmConfig, config, dict(options))
+    event_generator(seed, 0)  # validates the seed
+    with single_thread():
+        return _run_events(n, tool, poker, seed, noise, cfg)
+
+
+def _run_events(n, tool, poker, seed, noise, cfg) -> list[ContactEvent]:
+    ctx = _Context(tool, poker, noise, cfg)
+    plans = [_Plan(ctx, seed, i) for i in range(n)]
+    for _ in range(cfg.max_tries):
+        pending = [pl for pl in plans if pl.done is None]
+        if not pending:
+            break
+        props = [pl.propose() for pl in pending]
+        live = [(pl, pr) for pl, pr in zip(pending, props, strict=True) if pr is not None]
+        if live:
+            _solve_round(ctx, [a for a, _ in live], [b for _, b in live])
+    failed = [pl for pl in plans if pl.done is None]
+    if failed:
+        pl = failed[0]
+        st = pl.stats
+        reasons = {k: v for k, v in st.items() if k.startswith(("rejected", "ik_"))}
+        raise SimulationError(
+            f"could not place a contact for event {pl.index} (seed {seed}) after "
+            f"max_tries={cfg.max_tries} tries of {cfg.contact_batch} contacts: "
+            f"{st['contacts_geometric_ok']} of {st['contacts_drawn']} candidates passed the "
+            f"geometric checks; rejections and IK outcomes: {reasons}. Relax the options "
+            "(approach_cone, max_tilt, max_penetration, hand_jitter) or raise max_tries."
+        )
+    events = [_build_event(ctx, pl) for pl in plans]
+    meta = {
+        "tool": ctx.tool.name,
+        "poker": ctx.poker.name,
+        "seed": seed,
+        "config": _jsonable(asdict(cfg)),
+        "noise": _jsonable(asdict(noise)),
+    }
+    for e in events:
+        e.info.update({k: v for k, v in meta.items()})
+    return events
+
+
+def sample_dual_arm_event(
+    tool: Any = "wrench",
+    poker: Any = "poker",
+    seed: int = 0,
+    noise: nz.SensorNoise | None = None,
+    config: DualArmConfig | None = None,
+    **options: Any,
+) -> ContactEvent:
+    """Sample one contact event on the simulated SCOPE rig (see the module docstring).
+
+    Args:
+        tool, poker: an object name (``scope_torch.objects.known_objects()``), a path to a
+            watertight mesh (grasped by load_object's defaults) or a metadata JSON, or an
+            ObjectModel.
+        seed: non-negative integer; the same seed gives the same event (on one machine), and
+            equals event 0 of :func:`sample_dual_arm_events` with that seed.
+        noise: the sensor model (default :class:`SensorNoise`; ``SensorNoise.noiseless()`` for
+            exact wrenches).
+        config: a :class:`DualArmConfig`; ``options`` override its fields (and the
+            WindowConfig fields ``n_steady``, ``n_ramp``, ``n_contact``, ``rate_hz``,
+            ``reduce``).
+    Returns:
+        A ContactEvent (float64) with ground truth; ``info`` holds the draws and the sampler's
+        acceptance statistics.
+    Raises:
+        ValueError: unknown object, non-watertight mesh, object too thick for the gripper, bad
+            option values. TypeError: unknown option names.
+        SimulationError: no valid grasp / contact / IK solution within the bounded tries.
+    """
+    return _run(1, tool, poker, seed, noise, config, options)[0]
+
+
+def sample_dual_arm_events(
+    n: int,
+    seed: int = 0,
+    tool: Any = "wrench",
+    poker: Any = "poker",
+    noise: nz.SensorNoise | None = None,
+    config: DualArmConfig | None = None,
+    **options: Any,
+) -> ContactEvent:
+    """``n`` events as one batched ContactEvent (leading dimension n).
+
+    Event i uses the random stream of ``(seed, i)``; IK is batched over the events. The raw
+    series are stacked as ``series[k]`` with a leading n dimension (``t``, ``steady``,
+    ``contact`` are shared). ``info["events"]`` holds each event's own info and
+    ``info["stats"]`` the totals (grasp acceptance, contact acceptance, IK success).
+    """
+    t0 = time.perf_counter()
+    events = _run(n, tool, poker, seed, noise, config, options)
+    return batch_events(events, time.perf_counter() - t0)
+
+
+def summarize_stats(infos: list[dict]) -> dict[str, Any]:
+    """Totals of the per-event sampler statistics."""
+    tot: Counter = Counter()
+    for inf in infos:
+        tot.update(inf.get("stats", {}))
+
+    def rate(a, b):
+        return float(a) / float(b) if b else None
+
+    out = {
+        "totals": dict(tot),
+        "contact_geometric_acceptance": rate(tot["contacts_geometric_ok"], tot["contacts_drawn"]),
+        "ik_success_tool": rate(
+            tot["ik_tool_attempts"] - tot["ik_tool_failed"], tot["ik_tool_attempts"]
+        ),
+        "ik_success_poker": rate(
+            tot["ik_poker_attempts"] - tot["ik_poker_failed"], tot["ik_poker_attempts"]
+        ),
+        "mean_tries": sum(inf.get("tries", 0) for inf in infos) / max(len(infos), 1),
+    }
+    for k in ("tool", "poker", "object"):
+        if tot[f"grasp_drawn_{k}"]:
+            out[f"grasp_acceptance_{k}"] = rate(tot[f"grasp_accepted_{k}"], tot[f"grasp_drawn_{k}"])
+    return out
+
+
+def batch_events(events: list[ContactEvent], seconds: float | None = None) -> ContactEvent:
+    """Stack sampled events, keeping their series (stacked) and a merged info."""
+    batch = stack_events(events)
+    for arm in ("poker", "tool"):
+        ms = [getattr(e, arm) for e in events]
+        if all(m.series is not None for m in ms):
+            keys = set(ms[0].series)
+            series = {}
+            for k in sorted(keys):
+                vals = [m.series[k] for m in ms if k in m.series]
+                if len(vals) != len(ms):
+                    continue
+                if k in ("t", "steady", "contact"):
+                    series[k] = vals[0]
+                else:
+                    series[k] = torch.stack(vals)
+            getattr(batch, arm).series = series
+    infos = [e.info for e in events]
+    shared = {
+        k: v for k, v in infos[0].items() if k in ("tool", "poker", "seed", "config", "noise")
+    }
+    per = [{k: v for k, v in inf.items() if k not in shared} for inf in infos]
+    batch.info = {
+        **shared,
+        "sampler": infos[0].get("sampler"),
+        "n": len(events),
+        "stats": summarize_stats(infos),
+        "events": per,
+    }
+    if seconds is not None:
+        batch.info["seconds"] = seconds
+    return batch
