@@ -146,7 +146,7 @@ def se2_to_matrix(xzt: torch.Tensor) -> torch.Tensor:
 
 
 def matrix_to_se2(T: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`se2_to_matrix` for transforms in the x-z plane: ``(..., 4, 4) -> (..., 3)``.
+    """Inverse of :func:`se2_to_matrix` for x-z-plane transforms: ``(..., 4, 4) -> (..., 3)``.
 
     For a transform that is not planar, this is the projection that keeps x, z and the rotation
     angle of the x axis about y.
@@ -165,7 +165,7 @@ def wrench_adjoint(T_a_b: torch.Tensor) -> torch.Tensor:
     """``(..., 6, 6)`` matrix carrying a wrench ``[f; m]`` expressed in b (about b's origin) to a.
 
     ``f_a = R f_b`` and ``m_a = R m_b + p x (R f_b)``: the block matrix ``[[R, 0], [[p]x R, R]]``,
-    the inverse transpose of the twist adjoint, so that ``twist_a . wrench_a == twist_b . wrench_b``.
+    the inverse transpose of the twist adjoint, so ``twist_a . wrench_a == twist_b . wrench_b``.
     """
     _check_last(T_a_b, (4, 4), "T_a_b")
     R = T_a_b[..., :3, :3]

@@ -85,7 +85,9 @@ def test_wrench_adjoint_power_invariance():
     assert torch.allclose(g.transform_wrench(T, wrench_b), wrench_a, atol=1e-12)
     # wrench adjoint is the inverse transpose of the twist adjoint
     eye = torch.eye(6, dtype=D).expand(100, 6, 6)
-    assert torch.allclose(g.wrench_adjoint(T) @ g.twist_adjoint(T).transpose(-1, -2), eye, atol=1e-10)
+    assert torch.allclose(
+        g.wrench_adjoint(T) @ g.twist_adjoint(T).transpose(-1, -2), eye, atol=1e-10
+    )
     # composition: Ad(T1 T2) = Ad(T1) Ad(T2)
     T2 = random_transforms(100, 7)
     assert torch.allclose(

@@ -1,0 +1,491 @@
+"""SCOPE: simultaneous contact and object pose estimation for two grasped objects in contact.
+
+Per iteration (the paper's SCOPE algorithm), batched end to end:
+
+1. the pose noise model moves every pose particle ``[x, z, theta]_E`` of both objects
+   (uniform, +-2.5 mm and +-2.5 deg by default; moves that break grasp validity are undone);
+2. CPFGrasp runs for every pose particle of each object in one batched call;
+3. all ``N_opp^2`` (poker, tool) pose pairs are scored with
+   ``S_OPP = eta_P L_P + eta_C L_C + eta_F L_F`` (see :mod:`scope_torch.losses`);
+4. the best ``N_opp`` pairs are kept, their likelihoods ``exp(spread * S_OPP)`` renormalised,
+   and ``N_opp`` pairs drawn among them by low-variance resampling; each object's new particle
+   set is the corresponding member of the drawn pairs.
+
+Pose particles live in the hand plane of each end-effector: ``T_ee_obj = se2(x, z, theta) @
+T_ee_obj_nominal``. A trial batch (``run_batch``) is one more leading dimension of every tensor.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+
+from . import geometry as geo
+from .cpf import ContactBelief, CPFConfig, CPFGrasp
+from .events import ContactEvent, check_covariance
+from .grasp import grasp_valid
+from .losses import (
+    LOSS_NAMES,
+    contact_consistency,
+    force_alignment,
+    penetration_loss,
+    scope_score,
+)
+from .resample import low_variance_resample, normalize_log_weights
+
+__all__ = ["ScopeConfig", "Scope", "ScopeResult", "PoseBelief", "se2_weighted_mean"]
+
+OBJECTS = ("poker", "tool")
+
+
+@dataclass
+class ScopeConfig:
+    """SCOPE parameters; defaults are the paper's SCOPE table and the authors' code.
+
+    Attributes:
+        n_clp: contact particles per pose particle (N_clp).
+        n_opp: pose particles per object (N_opp); N_opp^2 pairs are scored per iteration.
+        n_cs: CPFGrasp steps per pose iteration (N_cs).
+        n_os: pose iterations (N_os; the paper's table says 10, the authors' config runs 20).
+        n_f: friction cone edges (N_f).
+        mu: friction coefficient of the cone.
+        eta_p, eta_c, eta_f: weights of L_P, L_C, L_F in S_OPP.
+        eps_pp: penetration threshold in points (epsilon_PP).
+        losses: which of "penetration", "contact", "force" enter S_OPP (the ablation switch).
+        spread: pair likelihood exp(spread * S_OPP) and contact likelihood
+            exp(spread * QP / qp_scale) (authors: -0.5).
+        qp_scale: CPF cost scale (authors: 10).
+        contact_step: contact motion model half-width (m).
+        pose_noise: half-widths of the uniform pose noise per iteration [x (m), z (m), theta (rad)].
+        init_box: half-widths of the uniform initial pose box per object, [x, z, theta].
+        grasp_tol: grasp validity distance (m): a pad centre within this of the surface.
+        init_oversample: candidates drawn per wanted initial particle before validity filtering.
+        min_acceptance: error if fewer than this fraction of initial candidates are valid.
+        penetration_points: poker surface points used for N_PP (None: all of them).
+        use_contact_region: contact particles only on each object's contact region (the
+            poker's tip; the whole tool).
+        refine: optional refinement config (see scope_torch.refine), None for the paper's method.
+    """
+
+    n_clp: int = 20
+    n_opp: int = 10
+    n_cs: int = 30
+    n_os: int = 10
+    n_f: int = 8
+    mu: float = 0.4
+    eta_p: float = 0.005
+    eta_c: float = 20.0
+    eta_f: float = 1.0
+    eps_pp: float = 144.0
+    losses: tuple[str, ...] = LOSS_NAMES
+    spread: float = -0.5
+    qp_scale: float = 10.0
+    contact_step: float = 0.005
+    pose_noise: tuple[float, float, float] = (0.0025, 0.0025, math.radians(2.5))
+    init_box: dict[str, tuple[float, float, float]] = field(
+        default_factory=lambda: {
+            "poker": (0.01, 0.01, math.radians(45.0)),
+            "tool": (0.03, 0.03, math.radians(45.0)),
+        }
+    )
+    grasp_tol: float = 0.001
+    init_oversample: int = 20
+    min_acceptance: float = 0.005
+    penetration_points: int | None = None
+    use_contact_region: bool = True
+    refine: Any = None
+
+    def __post_init__(self) -> None:
+        for name in ("n_clp", "n_opp", "n_cs", "n_os", "n_f", "init_oversample"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"ScopeConfig.{name} must be an integer >= 1, got {v!r}")
+        self.losses = tuple(self.losses)
+        bad = [x for x in self.losses if x not in LOSS_NAMES]
+        if bad or not self.losses:
+            raise ValueError(
+                f"ScopeConfig.losses must be a non-empty subset of {LOSS_NAMES}, got {self.losses}"
+            )
+        for k in OBJECTS:
+            if k not in self.init_box or len(self.init_box[k]) != 3:
+                raise ValueError(f"ScopeConfig.init_box needs a 3-tuple for {k!r}")
+
+    def cpf_config(self) -> CPFConfig:
+        return CPFConfig(
+            n_particles=self.n_clp,
+            n_steps=self.n_cs,
+            n_edges=self.n_f,
+            mu=self.mu,
+            step_size=self.contact_step,
+            spread=self.spread,
+            qp_scale=self.qp_scale,
+            use_contact_region=self.use_contact_region,
+        )
+
+
+def se2_weighted_mean(xzt: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Weighted mean in SE(2) of the hand plane: ``(..., N, 3), (..., N) -> (..., 3)``.
+
+    Translations average linearly; the angle is the circular mean ``atan2(sum w sin, sum w cos)``.
+    """
+    w = weights / weights.sum(-1, keepdim=True)
+    xz = (w[..., None] * xzt[..., :2]).sum(-2)
+    th = torch.atan2((w * xzt[..., 2].sin()).sum(-1), (w * xzt[..., 2].cos()).sum(-1))
+    return torch.cat((xz, th[..., None]), -1)
+
+
+@dataclass
+class PoseBelief:
+    """Pose particles of one object: ``xzt (..., N, 3)`` in-hand-plane parameters relative to
+    the nominal grasp, ``T_ee_obj (..., N, 4, 4)``, and normalised ``log_weights (..., N)``."""
+
+    xzt: torch.Tensor
+    T_ee_obj: torch.Tensor
+    log_weights: torch.Tensor
+
+    @property
+    def weights(self) -> torch.Tensor:
+        return self.log_weights.exp()
+
+
+@dataclass
+class ScopeResult:
+    """What SCOPE returns for one event (or a batch of events: one more leading dimension).
+
+    Attributes:
+        poses: {"poker": PoseBelief, "tool": PoseBelief}: the kept pose pairs of the last
+            iteration (before its resampling) with their pair weights.
+        contacts: {"poker": ContactBelief, "tool": ContactBelief} of those kept pairs.
+        particles: {"poker": (..., N_opp, 3), "tool": ...}: the resampled particle sets after the
+            last iteration (what a next event's filter would start from).
+        history: per-iteration dict of tensors: "xzt_poker", "xzt_tool" (kept pairs),
+            "weights", "penetration", "contact", "force", "score" (each (..., N_opp)).
+        nominal: {"poker": (4, 4), "tool": (4, 4)} nominal grasps the xzt are relative to.
+        radius_of_gyration: {"poker": m, "tool": m} from the objects' metadata (for E_agg).
+        config: the ScopeConfig used. elapsed_s: wall time of the run.
+    """
+
+    poses: dict[str, PoseBelief]
+    contacts: dict[str, ContactBelief]
+    particles: dict[str, torch.Tensor]
+    history: list[dict[str, torch.Tensor]]
+    nominal: dict[str, torch.Tensor]
+    radius_of_gyration: dict[str, float]
+    config: ScopeConfig
+    elapsed_s: float = 0.0
+
+    def estimate_xzt(self) -> dict[str, torch.Tensor]:
+        """Weighted SE(2) mean of each object's kept pose particles, ``(..., 3)``."""
+        return {k: se2_weighted_mean(p.xzt, p.weights) for k, p in self.poses.items()}
+
+    def estimate(self) -> dict[str, torch.Tensor]:
+        """``{"poker": (..., 4, 4), "tool": (..., 4, 4)}``: estimated T_ee_obj of each object."""
+        return {
+            k: geo.se2_to_matrix(v) @ self.nominal[k].to(v) for k, v in self.estimate_xzt().items()
+        }
+
+    def contact_point(self) -> torch.Tensor:
+        """``(..., 3)`` world-frame contact estimate: the weighted mean over kept pairs of the
+        mean of both objects' contact particles."""
+        w = self.poses["tool"].weights
+        mid = 0.5 * (self.contacts["poker"].mean_point() + self.contacts["tool"].mean_point())
+        return (w[..., None] * mid).sum(-2)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready summary: estimates, particles, weights, per-iteration losses."""
+
+        def lst(t: torch.Tensor) -> Any:
+            return t.detach().cpu().tolist()
+
+        return {
+            "estimate": {k: lst(v) for k, v in self.estimate().items()},
+            "estimate_xzt": {k: lst(v) for k, v in self.estimate_xzt().items()},
+            "poses": {
+                k: {"xzt": lst(p.xzt), "weights": lst(p.weights)} for k, p in self.poses.items()
+            },
+            "contact_point": lst(self.contact_point()),
+            "history": [{k: lst(v) for k, v in h.items()} for h in self.history],
+            "config": {
+                k: (list(v) if isinstance(v, tuple) else v)
+                for k, v in asdict(self.config).items()
+                if k != "refine"
+            },
+            "elapsed_s": self.elapsed_s,
+        }
+
+
+class Scope:
+    """The SCOPE estimator. ``Scope(ScopeConfig()).run(event, seed=0)``."""
+
+    def __init__(self, config: ScopeConfig | None = None, prior: Any = None) -> None:
+        self.config = config or ScopeConfig()
+        if not isinstance(self.config, ScopeConfig):
+            raise TypeError(f"config must be a ScopeConfig, got {type(self.config).__name__}")
+        self.prior = prior
+        self.cpf = CPFGrasp(self.config.cpf_config())
+
+    # ------------------------------------------------------------------ public API
+    def run(
+        self,
+        event: ContactEvent,
+        seed: int | None = None,
+        generator: torch.Generator | None = None,
+        init: ScopeResult | dict[str, torch.Tensor] | None = None,
+    ) -> ScopeResult:
+        """Estimate both in-hand poses and the contact from one event.
+
+        Args:
+            event: a :class:`ContactEvent` (single or batched: then use :meth:`run_batch`).
+            seed: seeds a fresh torch.Generator (default 0) unless ``generator`` is given.
+            generator: the source of all randomness.
+            init: seed the pose particles from a previous result (its resampled ``particles``)
+                or from a dict {"poker": (..., N_opp, 3), "tool": ...} of xzt particles,
+                instead of drawing them from the prior box.
+        """
+        if not isinstance(event, ContactEvent):
+            raise TypeError(f"event must be a ContactEvent, got {type(event).__name__}")
+        if generator is None:
+            generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
+        return self._run(event, generator, init)
+
+    def run_batch(
+        self,
+        events: ContactEvent | list[ContactEvent],
+        seed: int | None = None,
+        generator: torch.Generator | None = None,
+        init: ScopeResult | dict[str, torch.Tensor] | None = None,
+    ) -> ScopeResult:
+        """Many trials in one call: a batched event (leading dimension B) or a list of events
+        (stacked). Every tensor of the result has the leading dimension B."""
+        from .events import stack_events
+
+        if isinstance(events, list):
+            events = stack_events(events)
+        if len(events.batch_shape) != 1:
+            raise ValueError(
+                f"run_batch needs events with one batch dimension, got {tuple(events.batch_shape)}"
+            )
+        return self.run(events, seed=seed, generator=generator, init=init)
+
+    # ------------------------------------------------------------------ internals
+    def _check_event(self, event: ContactEvent) -> None:
+        for k in OBJECTS:
+            m = getattr(event, k)
+            obj = m.object
+            for attr in ("sdf", "surface_points", "surface_normals", "T_ee_obj_nominal"):
+                if not hasattr(obj, attr):
+                    raise TypeError(
+                        f"event.{k}.object must be an ObjectModel (load_object(...)); "
+                        f"{type(obj).__name__} has no {attr!r}"
+                    )
+            check_covariance(m.wrench_cov, f"event.{k}.wrench_cov")
+            self.cpf._check_contact(m)
+
+    def _sample_init(
+        self, k: str, event: ContactEvent, gen: torch.Generator, dtype: torch.dtype
+    ) -> torch.Tensor:
+        c = self.config
+        m = getattr(event, k)
+        B = tuple(event.batch_shape)
+        if self.prior is not None:
+            return self.prior.sample(c.n_opp, {"event": event, "object": k}, gen).to(dtype)
+        n_cand = c.n_opp * c.init_oversample
+        half = torch.tensor(c.init_box[k], dtype=dtype)
+        cand = (2 * torch.rand(*B, n_cand, 3, dtype=dtype, generator=gen) - 1) * half
+        valid = self._valid(k, m, cand)
+        return self._pick_valid(cand, valid, c.n_opp, gen, k)
+
+    def _valid(self, k: str, m: Any, xzt: torch.Tensor) -> torch.Tensor:
+        nominal = torch.as_tensor(m.object.T_ee_obj_nominal).to(xzt)
+        T = geo.se2_to_matrix(xzt) @ nominal
+        width = m.gripper_width.to(xzt).reshape(
+            *m.batch_shape, *([1] * (xzt.dim() - 1 - len(m.batch_shape)))
+        )
+        return grasp_valid(m.object, T, width, self.config.grasp_tol)
+
+    def _pick_valid(
+        self, cand: torch.Tensor, valid: torch.Tensor, n: int, gen: torch.Generator, k: str
+    ) -> torch.Tensor:
+        frac = valid.to(cand.dtype).mean(-1)
+        if bool((frac < self.config.min_acceptance).any()):
+            raise ValueError(
+                f"SCOPE could not initialise the {k} pose particles: only "
+                f"{float(frac.min()) * 100:.2f}% of {cand.shape[-2]} candidates in the initial box "
+                f"satisfy grasp validity (pad centre within {self.config.grasp_tol * 1e3:.1f} mm "
+                "of the surface); check the gripper width, the nominal grasp and init_box"
+            )
+        # valid candidates first, in random order; fill any shortfall with random valid repeats
+        key = valid.to(cand.dtype) + 0.5 * torch.rand(valid.shape, dtype=cand.dtype, generator=gen)
+        top = key.topk(n, dim=-1).indices
+        ok = torch.gather(valid, -1, top)
+        fill = torch.multinomial(
+            valid.reshape(-1, valid.shape[-1]).to(cand.dtype), n, replacement=True, generator=gen
+        ).reshape(top.shape)
+        pick = torch.where(ok, top, fill)
+        return torch.gather(cand, -2, pick[..., None].expand(*pick.shape, 3))
+
+    def _pose_noise(self, xzt: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+        half = torch.tensor(self.config.pose_noise, dtype=xzt.dtype)
+        return xzt + (2 * torch.rand(xzt.shape, dtype=xzt.dtype, generator=gen) - 1) * half
+
+    def _penetration_points(self, obj: Any, dtype: torch.dtype) -> torch.Tensor:
+        pts = torch.as_tensor(obj.surface_points).to(dtype)
+        n = self.config.penetration_points
+        if n is not None and n < pts.shape[0]:
+            idx = torch.linspace(0, pts.shape[0] - 1, n).round().long()
+            pts = pts[idx]
+        return pts
+
+    def _pair_losses(
+        self,
+        event: ContactEvent,
+        T_p: torch.Tensor,
+        T_t: torch.Tensor,
+        bel_p: ContactBelief,
+        bel_t: ContactBelief,
+        pen_pts: torch.Tensor,
+    ) -> dict[str, torch.Tensor | None]:
+        """All three losses for every (poker i, tool j) pair: each (*B, N_opp, N_opp)."""
+        c = self.config
+        out: dict[str, torch.Tensor | None] = {}
+        wp, wt = bel_p.weights[..., :, None, :], bel_t.weights[..., None, :, :]
+        if "contact" in c.losses:
+            out["contact"] = contact_consistency(
+                bel_p.points_world[..., :, None, :, :],
+                wp,
+                bel_t.points_world[..., None, :, :, :],
+                wt,
+            )
+        if "force" in c.losses:
+            out["force"] = force_alignment(
+                bel_p.forces_world[..., :, None, :, :],
+                wp,
+                bel_t.forces_world[..., None, :, :, :],
+                wt,
+            )
+        if "penetration" in c.losses:
+            B = len(event.batch_shape)
+            T_wp = event.poker.T_world_ee.reshape(*event.batch_shape, 1, 4, 4) @ T_p
+            T_wt = event.tool.T_world_ee.reshape(*event.batch_shape, 1, 4, 4) @ T_t
+            # poker surface points in the tool's frame, for every pair: (*B, Np, Nt, M, 3)
+            T_rel = geo.invert(T_wt)[..., None, :, :, :] @ T_wp[..., :, None, :, :]
+            del B
+            pts = geo.transform_points(T_rel, pen_pts)
+            d, _ = event.tool.object.sdf(pts)
+            out["penetration"] = penetration_loss(d, c.eps_pp)
+        return out
+
+    def _run(self, event: ContactEvent, gen: torch.Generator, init: Any) -> ScopeResult:
+        t0 = time.perf_counter()
+        c = self.config
+        self._check_event(event)
+        dtype = event.poker.wrench.dtype
+        B = tuple(event.batch_shape)
+        nominal = {
+            k: torch.as_tensor(getattr(event, k).object.T_ee_obj_nominal).to(dtype) for k in OBJECTS
+        }
+        if init is None:
+            xzt = {k: self._sample_init(k, event, gen, dtype) for k in OBJECTS}
+        else:
+            parts = init.particles if isinstance(init, ScopeResult) else init
+            xzt = {}
+            for k in OBJECTS:
+                v = torch.as_tensor(parts[k]).to(dtype)
+                if tuple(v.shape) != (*B, c.n_opp, 3):
+                    raise ValueError(
+                        f"init[{k!r}] must have shape {(*B, c.n_opp, 3)}, got {tuple(v.shape)}"
+                    )
+                xzt[k] = v.clone()
+        pen_pts = self._penetration_points(event.poker.object, dtype)
+        history: list[dict[str, torch.Tensor]] = []
+        n = c.n_opp
+        for _it in range(c.n_os):
+            # 1. pose noise model (moves that break grasp validity are undone)
+            for k in OBJECTS:
+                moved = self._pose_noise(xzt[k], gen)
+                ok = self._valid(k, getattr(event, k), moved)
+                xzt[k] = torch.where(ok[..., None], moved, xzt[k])
+            T = {k: geo.se2_to_matrix(xzt[k]) @ nominal[k] for k in OBJECTS}
+            # 2. CPFGrasp for every pose particle of each object, one call per object
+            bel = {
+                k: self.cpf.run(getattr(event, k), T_ee_obj=T[k], generator=gen, check=False)
+                for k in OBJECTS
+            }
+            # 3. score all N_opp^2 pairs
+            L = self._pair_losses(event, T["poker"], T["tool"], bel["poker"], bel["tool"], pen_pts)
+            S = scope_score(
+                L.get("penetration"), L.get("contact"), L.get("force"), c.eta_p, c.eta_c, c.eta_f
+            )  # (*B, n, n)
+            flatS = S.reshape(*B, n * n)
+            # 4. keep the best N_opp pairs, renormalise, low-variance resample among them
+            best = flatS.topk(n, dim=-1, largest=False).indices  # (*B, n)
+            keptS = torch.gather(flatS, -1, best)
+            log_w = normalize_log_weights(c.spread * keptS)
+            ip, jt = best // n, best % n
+            kept = {"poker": ip, "tool": jt}
+            hist = {
+                f"xzt_{k}": torch.gather(xzt[k], -2, kept[k][..., None].expand(*B, n, 3))
+                for k in OBJECTS
+            }
+            hist["weights"] = log_w.exp()
+            hist["score"] = keptS
+            for name in LOSS_NAMES:
+                if L.get(name) is not None:
+                    hist[name] = torch.gather(L[name].reshape(*B, n * n), -1, best)
+            history.append(hist)
+            draw = low_variance_resample(log_w, generator=gen)  # (*B, n) into kept pairs
+            new = {
+                k: torch.gather(hist[f"xzt_{k}"], -2, draw[..., None].expand(*B, n, 3))
+                for k in OBJECTS
+            }
+            last = (kept, log_w, bel, T)
+            xzt = new
+        kept, log_w, bel, T = last
+        poses, contacts = {}, {}
+        for k in OBJECTS:
+            idx = kept[k]
+            poses[k] = PoseBelief(
+                xzt=history[-1][f"xzt_{k}"],
+                T_ee_obj=torch.gather(T[k], -3, idx[..., None, None].expand(*B, n, 4, 4)),
+                log_weights=log_w,
+            )
+            contacts[k] = _gather_belief(bel[k], idx)
+        rg = {
+            k: float(getattr(getattr(event, k).object, "radius_of_gyration", float("nan")))
+            for k in OBJECTS
+        }
+        return ScopeResult(
+            poses=poses,
+            contacts=contacts,
+            particles=xzt,
+            history=history,
+            nominal=nominal,
+            radius_of_gyration=rg,
+            config=c,
+            elapsed_s=time.perf_counter() - t0,
+        )
+
+
+def _gather_belief(b: ContactBelief, idx: torch.Tensor) -> ContactBelief:
+    """Select pose hypotheses ``idx (*B, k)`` from a belief of batch ``(*B, H)``."""
+
+    def g(t: torch.Tensor) -> torch.Tensor:
+        extra = t.dim() - idx.dim()
+        ii = idx.reshape(*idx.shape, *([1] * extra)).expand(*idx.shape, *t.shape[idx.dim() :])
+        return torch.gather(t, idx.dim() - 1, ii)
+
+    return ContactBelief(
+        indices=g(b.indices),
+        points_obj=g(b.points_obj),
+        points_ee=g(b.points_ee),
+        points_world=g(b.points_world),
+        forces_contact=g(b.forces_contact),
+        forces_ee=g(b.forces_ee),
+        forces_world=g(b.forces_world),
+        costs=g(b.costs),
+        log_weights=g(b.log_weights),
+    )
