@@ -37,7 +37,7 @@ from .losses import (
 )
 from .resample import low_variance_resample, normalize_log_weights
 
-__all__ = ["ScopeConfig", "Scope", "ScopeResult", "PoseBelief", "se2_weighted_mean"]
+__all__ = ["ScopeConfig", "Scope", "ScopeResult", "PoseBelief", "se2_weighted_mean", "best_pairs"]
 
 OBJECTS = ("poker", "tool")
 
@@ -55,6 +55,10 @@ class ScopeConfig:
         mu: friction coefficient of the cone.
         eta_p, eta_c, eta_f: weights of L_P, L_C, L_F in S_OPP.
         eps_pp: penetration threshold in points (epsilon_PP).
+        eta_q: weight of an evidence term that is not in the paper (0 = the paper's score):
+            ``S_OPP += eta_q (QP_min(H_p) + QP_min(H_t)) / 2``, the negative profile
+            log-likelihood of each pose (its best contact particle's whitened NNLS residual), so
+            that poses whose CPF cannot explain their arm's wrench at all are penalised.
         losses: which of "penetration", "contact", "force" enter S_OPP (the ablation switch).
         spread: pair likelihood exp(spread * S_OPP) and contact likelihood
             exp(spread * QP / qp_scale) (authors: -0.5).
@@ -81,6 +85,7 @@ class ScopeConfig:
     eta_c: float = 20.0
     eta_f: float = 1.0
     eps_pp: float = 144.0
+    eta_q: float = 0.0
     losses: tuple[str, ...] = LOSS_NAMES
     spread: float = -0.5
     qp_scale: float = 10.0
@@ -136,6 +141,17 @@ def se2_weighted_mean(xzt: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     xz = (w[..., None] * xzt[..., :2]).sum(-2)
     th = torch.atan2((w * xzt[..., 2].sin()).sum(-1), (w * xzt[..., 2].cos()).sum(-1))
     return torch.cat((xz, th[..., None]), -1)
+
+
+def best_pairs(S: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The ``k`` lowest-score pairs of ``S (..., N_p, N_t)``, best first.
+
+    Returns ``(i_poker (..., k), j_tool (..., k), score (..., k))``.
+    """
+    n_t = S.shape[-1]
+    flat = S.reshape(*S.shape[:-2], -1)
+    kept, idx = flat.topk(k, dim=-1, largest=False, sorted=True)
+    return idx // n_t, idx % n_t, kept
 
 
 @dataclass
@@ -420,12 +436,12 @@ class Scope:
             S = scope_score(
                 L.get("penetration"), L.get("contact"), L.get("force"), c.eta_p, c.eta_c, c.eta_f
             )  # (*B, n, n)
-            flatS = S.reshape(*B, n * n)
-            # 4. keep the best N_opp pairs, renormalise, low-variance resample among them
-            best = flatS.topk(n, dim=-1, largest=False).indices  # (*B, n)
-            keptS = torch.gather(flatS, -1, best)
+            if c.eta_q:
+                ev_p = _log_evidence(bel["poker"], c)  # (*B, n)
+                ev_t = _log_evidence(bel["tool"], c)
+                S = S - c.eta_q * (ev_p[..., :, None] + ev_t[..., None, :])
+            ip, jt, keptS = best_pairs(S, n)
             log_w = normalize_log_weights(c.spread * keptS)
-            ip, jt = best // n, best % n
             kept = {"poker": ip, "tool": jt}
             hist = {
                 f"xzt_{k}": torch.gather(xzt[k], -2, kept[k][..., None].expand(*B, n, 3))
@@ -435,7 +451,7 @@ class Scope:
             hist["score"] = keptS
             for name in LOSS_NAMES:
                 if L.get(name) is not None:
-                    hist[name] = torch.gather(L[name].reshape(*B, n * n), -1, best)
+                    hist[name] = torch.gather(L[name].reshape(*B, n * n), -1, ip * n + jt)
             history.append(hist)
             draw = low_variance_resample(log_w, generator=gen)  # (*B, n) into kept pairs
             new = {
@@ -468,6 +484,13 @@ class Scope:
             config=c,
             elapsed_s=time.perf_counter() - t0,
         )
+
+
+def _log_evidence(b: ContactBelief, c: ScopeConfig) -> torch.Tensor:
+    """Profile log-likelihood of a pose hypothesis: ``-QP_min / 2`` with QP_min the best contact
+    particle's whitened NNLS residual, i.e. how well pose H can explain its arm's wrench at all
+    under the calibrated Gaussian noise (the contact weights alone are normalised per pose)."""
+    return -0.5 * b.costs.amin(-1)
 
 
 def _gather_belief(b: ContactBelief, idx: torch.Tensor) -> ContactBelief:

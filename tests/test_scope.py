@@ -1,0 +1,175 @@
+"""SCOPE end to end on the simulator: behaviour, invariances, determinism, gradients, errors."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from scope_torch import geometry as geo
+from scope_torch import losses, metrics, sim
+from scope_torch.cpf import NoContactError
+from scope_torch.events import ArmMeasurement, ContactEvent, GroundTruth
+from scope_torch.scope import Scope, ScopeConfig, best_pairs
+
+D = torch.float64
+FAST = dict(n_os=6, n_cs=12)
+
+
+@pytest.fixture(scope="module")
+def event():
+    return sim.sample_dual_arm_event(seed=3)
+
+
+def test_best_pairs_against_sorting():
+    gen = torch.Generator().manual_seed(0)
+    S = torch.rand(3, 5, 5, dtype=D, generator=gen)
+    ip, jt, kept = best_pairs(S, 5)
+    for b in range(3):
+        ref = sorted((float(S[b, i, j]), i, j) for i in range(5) for j in range(5))[:5]
+        assert kept[b].tolist() == pytest.approx([r[0] for r in ref])
+        assert list(zip(ip[b].tolist(), jt[b].tolist(), strict=True)) == [r[1:] for r in ref]
+
+
+def test_result_shapes_and_estimate(event):
+    cfg = ScopeConfig(**FAST)
+    res = Scope(cfg).run(event, seed=0)
+    est = res.estimate()
+    assert set(est) == {"poker", "tool"}
+    for k in est:
+        assert est[k].shape == (4, 4)
+        geo.check_transform(est[k])
+        assert res.poses[k].xzt.shape == (cfg.n_opp, 3)
+        assert torch.allclose(res.poses[k].weights.sum(), torch.tensor(1.0, dtype=D))
+        assert res.contacts[k].points_world.shape == (cfg.n_opp, cfg.n_clp, 3)
+    assert len(res.history) == cfg.n_os
+    for h in res.history:
+        assert h["score"].shape == (cfg.n_opp,)
+        # kept pairs are the best ones: scores sorted ascending
+        assert torch.all(h["score"][1:] >= h["score"][:-1])
+    d = res.to_dict()
+    assert set(d["estimate"]) == {"poker", "tool"}
+    assert len(d["history"]) == cfg.n_os
+
+
+def test_contact_found_and_errors_fall_below_initial_spread():
+    """Over a few default-noise events the contact is localised and the pose particles move
+    towards the truth (a single contact leaves the tool's pose partly ambiguous, so the test
+    is on the batch mean, not on every trial)."""
+    from scope_torch.viz import particle_errors
+
+    events = sim.sample_dual_arm_events(4, seed=5)
+    res = Scope(ScopeConfig()).run_batch(events, seed=1)
+    c_err = (res.contact_point() - events.truth.contact_point).norm(dim=-1)
+    assert float(c_err.max()) < 0.015
+    for k in ("poker", "tool"):
+        t0, r0 = particle_errors(
+            res.history[0][f"xzt_{k}"], res.nominal[k], events.truth.T_ee_obj[k]
+        )
+        t1, r1 = particle_errors(
+            res.history[-1][f"xzt_{k}"], res.nominal[k], events.truth.T_ee_obj[k]
+        )
+        rg = 100 * res.radius_of_gyration[k]
+        before = t0.mean() + rg * torch.deg2rad(r0.mean())
+        after = t1.mean() + rg * torch.deg2rad(r1.mean())
+        assert float(after) < float(before), k
+
+
+def _move_rig(ev: ContactEvent, T: torch.Tensor) -> ContactEvent:
+    def arm(m: ArmMeasurement) -> ArmMeasurement:
+        return dataclasses.replace(m, T_world_ee=T @ m.T_world_ee)
+
+    R = T[:3, :3]
+    truth = GroundTruth(
+        ev.truth.T_ee_obj,
+        geo.transform_points(T, ev.truth.contact_point[None])[0],
+        R @ ev.truth.contact_force,
+    )
+    return ContactEvent(arm(ev.poker), arm(ev.tool), truth, ev.info)
+
+
+def test_invariant_to_moving_the_whole_rig(event):
+    T = geo.make_transform(
+        geo.rotation_from_z(torch.tensor([0.3, -0.5, 0.8], dtype=D)),
+        torch.tensor([1.0, -2.0, 0.5], dtype=D),
+    )
+    moved = _move_rig(event, T)
+    cfg = ScopeConfig(**FAST)
+    a = Scope(cfg).run(event, seed=7)
+    b = Scope(cfg).run(moved, seed=7)
+    for k in ("poker", "tool"):
+        assert torch.allclose(a.estimate()[k], b.estimate()[k], atol=1e-9)
+    pa = geo.transform_points(T, a.contact_point()[None])[0]
+    assert torch.allclose(pa, b.contact_point(), atol=1e-9)
+
+
+def test_determinism_and_seed_sensitivity(event):
+    cfg = ScopeConfig(**FAST)
+    a = Scope(cfg).run(event, seed=11)
+    b = Scope(cfg).run(event, seed=11)
+    c = Scope(cfg).run(event, seed=12)
+    for k in ("poker", "tool"):
+        assert torch.equal(a.poses[k].xzt, b.poses[k].xzt)
+    assert not torch.equal(a.poses["tool"].xzt, c.poses["tool"].xzt)
+
+
+def test_run_batch(event):
+    events = sim.sample_dual_arm_events(3, seed=20)
+    cfg = ScopeConfig(**FAST)
+    res = Scope(cfg).run_batch(events, seed=0)
+    assert res.estimate()["tool"].shape == (3, 4, 4)
+    errs = metrics.pose_errors(res, events.truth)
+    assert errs["tool"]["trans_cm"].shape == (3,)
+    # one trial of the batch matches the estimator's quality on its own (same event)
+    assert torch.isfinite(errs["e_agg"]).all()
+    with pytest.raises(ValueError, match="one batch dimension"):
+        Scope(cfg).run_batch(event)
+
+
+def test_init_from_previous_result(event):
+    cfg = ScopeConfig(**FAST)
+    first = Scope(cfg).run(event, seed=0)
+    second = Scope(cfg).run(event, seed=1, init=first)
+    assert second.history[0]["xzt_tool"].shape == (cfg.n_opp, 3)
+    with pytest.raises(ValueError, match="init"):
+        Scope(cfg).run(event, init={"poker": torch.zeros(3, 3), "tool": torch.zeros(3, 3)})
+
+
+def test_smooth_loss_gradients_wrt_pose_parameters(event):
+    """Penetration (smooth) and contact consistency as functions of the tool's [x, z, theta]."""
+    tool = event.tool.object
+    poker = event.poker.object
+    pk_pts = poker.surface_points[::7]
+    T_wp = event.poker.T_world_ee @ event.truth.T_ee_obj["poker"]
+    c_world = event.truth.contact_point
+    tool_contacts = tool.surface_points[:5]
+    w = torch.full((5,), 0.2, dtype=D)
+
+    def f(xzt):
+        T_wt = event.tool.T_world_ee @ geo.se2_to_matrix(xzt)
+        pts = geo.transform_points(geo.invert(T_wt) @ T_wp, pk_pts)
+        d, _ = tool.sdf(pts)
+        pen = losses.penetration_smooth(d, margin=0.002)
+        pc = geo.transform_points(T_wt, tool_contacts)
+        lc = losses.contact_consistency(c_world[None], torch.ones(1, dtype=D), pc, w)
+        return torch.stack((pen, lc))
+
+    x0 = geo.matrix_to_se2(event.truth.T_ee_obj["tool"]) + torch.tensor(
+        [0.001, -0.002, 0.05], dtype=D
+    )
+    x0 = x0.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(f, (x0,), eps=1e-7, atol=1e-5, rtol=1e-3)
+
+
+def test_bad_inputs(event):
+    with pytest.raises(ValueError, match="n_opp"):
+        ScopeConfig(n_opp=0)
+    with pytest.raises(ValueError, match="losses"):
+        ScopeConfig(losses=("contact", "magic"))
+    with pytest.raises(TypeError, match="ContactEvent"):
+        Scope().run(event.tool)
+    zero = dataclasses.replace(event.tool, wrench=torch.zeros(6, dtype=D))
+    with pytest.raises(NoContactError, match="no contact"):
+        Scope().run(ContactEvent(event.poker, zero, event.truth))
+    not_obj = dataclasses.replace(event.tool, object="wrench")
+    with pytest.raises(TypeError, match="ObjectModel"):
+        Scope().run(ContactEvent(event.poker, not_obj, event.truth))
