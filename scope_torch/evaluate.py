@@ -25,6 +25,7 @@ __all__ = [
     "PAPER_SWEEP",
     "PAPER_CPFGRASP_MM",
     "eval_cpfgrasp",
+    "summary_row",
     "eval_scope_rows",
     "eval_ablation",
     "eval_sweep",
@@ -122,7 +123,9 @@ def format_cpfgrasp(res: dict[str, Any]) -> str:
 
 
 # ------------------------------------------------------------------------------ SCOPE rows
-def _row(errs: dict[str, Any], rg: dict[str, float]) -> dict[str, Any]:
+def summary_row(errs: dict[str, Any], rg: dict[str, float]) -> dict[str, Any]:
+    """One table row from batched :func:`metrics.pose_errors`: mean/std per column, E_agg of
+    the means (as the paper's rows), and the per-trial E_agg."""
     row: dict[str, Any] = {}
     for k in ("poker", "tool"):
         for m in ("trans_cm", "rot_deg"):
@@ -155,7 +158,7 @@ def eval_scope_rows(
         res = Scope(cfg).run_batch(events, seed=seed)
         el = time.perf_counter() - t0
         errs = metrics.pose_errors(res, events.truth)
-        row = _row(errs, res.radius_of_gyration)
+        row = summary_row(errs, res.radius_of_gyration)
         row["elapsed_s"] = el
         row["trials"] = int(events.batch_shape[0])
         rows.append(row)
