@@ -62,6 +62,10 @@ class CPFConfig:
             (e.g. the poker's tip) instead of its whole surface.
         min_force_sigma: a measured force whose whitened norm is below this is "no contact".
         record_history: keep per-step particles and weights in the belief (for plots).
+        init: "uniform" (the paper: initial particles uniform over the surface region) or
+            "scored" (not in the paper: score every surface sample of the region once and draw
+            the initial particles from that discrete posterior; robust against a filter that
+            never visits the true contact's neighbourhood, at the cost of one fit per sample).
     """
 
     n_particles: int = 40
@@ -74,8 +78,11 @@ class CPFConfig:
     use_contact_region: bool = True
     min_force_sigma: float = 3.0
     record_history: bool = False
+    init: str = "uniform"
 
     def __post_init__(self) -> None:
+        if self.init not in ("uniform", "scored"):
+            raise ValueError(f"CPFConfig.init must be 'uniform' or 'scored', got {self.init!r}")
         for name in ("n_particles", "n_steps", "n_edges"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -392,7 +399,16 @@ class CPFGrasp:
         p_eo = T_ee_obj[..., None, :3, 3]
         w_p = w[..., None, :]
         weight_p = weight.unsqueeze(len(batch))
-        idx = (draws.init * n_region).long().clamp_(max=n_region - 1)
+        if c.init == "scored":
+            # score every region sample once and draw the initial particles from that exact
+            # discrete posterior (low-variance resampling with the draw's first offset)
+            R_all = R_eo @ frames
+            r_all = (R_eo @ pts[..., None])[..., 0] + p_eo
+            _, _, cost_all = grasp_wrench_fit(R_all, r_all, w_p, weight_p, edges)
+            u0 = draws.init[..., 0]
+            idx = low_variance_resample(c.spread * cost_all / c.qp_scale, c.n_particles, u=u0)
+        else:
+            idx = (draws.init * n_region).long().clamp_(max=n_region - 1)
         log_w = torch.zeros(*batch, c.n_particles, dtype=dtype, device=device)
         history: list[dict[str, torch.Tensor]] | None = [] if c.record_history else None
         for step in range(c.n_steps):
