@@ -672,6 +672,39 @@ class Robot:
         gain = S / (S * S + lam2)
         return (U @ (gain * (Vh @ tau[..., None])[..., 0])[..., None])[..., 0]
 
+    # ---- dynamics (scope_torch.dynamics; fixed base, fingers locked) -----------------------
+
+    def _dynamics(self, gripper_width: float | None = None) -> Any:
+        from .dynamics import dynamics_model
+
+        return dynamics_model(self, gripper_width)
+
+    def mass_matrix(self, q: Any, gripper_width: float | None = None) -> torch.Tensor:
+        """Joint-space inertia matrix ``H(q)`` (..., n, n) from the URDF inertials, the links
+        after the last joint (hand, fingers locked at ``gripper_width / 2`` each, default
+        0.04 m) lumped into the last link. See :mod:`scope_torch.dynamics`."""
+        return self._dynamics(gripper_width).mass_matrix(self._as_q(q))
+
+    def coriolis_matrix(self, q: Any, qd: Any, gripper_width: float | None = None) -> torch.Tensor:
+        """Christoffel Coriolis matrix ``C(q, qd)`` (..., n, n) (``Hdot - 2C`` skew)."""
+        return self._dynamics(gripper_width).coriolis_matrix(self._as_q(q), qd)
+
+    def gravity_torques(self, q: Any, gripper_width: float | None = None) -> torch.Tensor:
+        """Gravity torques ``g(q)`` (..., n), gravity -9.81 m/s^2 along z of the base frame."""
+        return self._dynamics(gripper_width).gravity_torques(self._as_q(q))
+
+    def inverse_dynamics(
+        self, q: Any, qd: Any, qdd: Any, gripper_width: float | None = None
+    ) -> torch.Tensor:
+        """RNEA ``tau = H qdd + C qd + g`` (..., n) in N m."""
+        return self._dynamics(gripper_width).inverse_dynamics(self._as_q(q), qd, qdd)
+
+    def forward_dynamics(
+        self, q: Any, qd: Any, tau: Any, gripper_width: float | None = None
+    ) -> torch.Tensor:
+        """Joint accelerations ``qdd = H^-1 (tau - C qd - g)`` (..., n) in rad/s^2."""
+        return self._dynamics(gripper_width).forward_dynamics(self._as_q(q), qd, tau)
+
     # ---- gripper ---------------------------------------------------------------------------
 
     def _as_width(self, width: Any, ref: torch.Tensor | None = None) -> torch.Tensor:

@@ -1,0 +1,573 @@
+"""Residual (generalised-momentum) observer of De Luca et al. (2005), a contact simulator, and
+the recipe from recorded joint data to an :class:`~scope_torch.events.ArmMeasurement`.
+
+The observer (the paper's Eq. 2, with the gravity term written out): with
+``H qdd + C qd + g = tau + tau_ext`` the momentum ``p = H qd`` obeys
+``pdot = tau + tau_ext + C^T qd - g`` (because ``Hdot = C + C^T``), and
+
+    gamma(t) = K_I ( p(t) - p(0) - int_0^t (tau + C^T qd - g + gamma) ds )
+
+gives ``gammadot = K_I (tau_ext - gamma)``: each joint's residual follows the external torque
+through a first-order low-pass with time constant ``1 / K_I`` (no joint accelerations needed).
+
+Discrete time (samples ``t_k``, ``k = 0..T-1``; ``gamma_0 = 0``): the known part
+``beta = tau + C^T qd - g`` and the feedback ``gamma`` are integrated sample to sample,
+
+- ``method="trapezoid"`` (default): ``beta`` and ``gamma`` by the trapezoid rule; the
+  ``gamma_k`` on both sides is solved in closed form (``K_I`` is diagonal), so the scheme is
+  implicit, unconditionally stable and its step response matches ``1 - exp(-K_I t)`` to
+  O((K_I dt)^2);
+- ``method="euler"``: left rectangles (``sum_{j<k} (beta_j + gamma_j) dt_j``), the textbook
+  discrete observer (stable for ``K_I dt < 2``).
+
+With ``torque_hold=True`` (default) the motor torque is integrated as a zero-order hold
+(``tau_k`` acts on ``[t_k, t_k+1)``, as a 1 kHz torque loop applies it) whatever the method; set
+it False for a sampled continuous torque signal (e.g. a link-side torque sensor at a high rate).
+
+Everything is batched over leading dimensions of the series: ``q (..., T, n)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from .dynamics import RigidBodyDynamics, _mv, dynamics_model
+
+__all__ = [
+    "ContactTrajectory",
+    "JointPDController",
+    "ResidualObserver",
+    "arm_measurement_from_joint_data",
+    "first_order_response",
+    "measurement_from_joint_data",
+    "simulate_contact_trajectory",
+]
+
+
+def _tensor(x: Any, name: str, dtype: torch.dtype | None = None, device: Any = None):
+    if isinstance(x, torch.Tensor):
+        t = x if x.is_floating_point() else x.to(torch.float64)
+    else:
+        try:
+            t = torch.as_tensor(np.asarray(x, dtype=np.float64))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{name} must be an array of numbers: {exc}") from None
+    if dtype is not None:
+        t = t.to(dtype=dtype, device=device)
+    return t
+
+
+def _first_bad(x: torch.Tensor, time_dim: int) -> int:
+    bad = ~torch.isfinite(x)
+    dims = [d for d in range(x.ndim) if d != time_dim % x.ndim]
+    per_t = bad.any(dim=dims[-1]) if dims else bad
+    for d in sorted(dims[:-1], reverse=True):
+        per_t = per_t.any(dim=d)
+    return int(torch.nonzero(per_t.reshape(-1))[0, 0])
+
+
+class ResidualObserver:
+    """Discrete residual observer ``gamma`` for a robot (see the module docstring).
+
+    Args:
+        robot: a :class:`~scope_torch.robot.Robot` (or a :class:`RigidBodyDynamics`).
+        gain: ``K_I`` in 1/s, a positive scalar or one per joint ``(n,)``.
+        method: ``"trapezoid"`` or ``"euler"``.
+        torque_hold: integrate ``tau_motor`` as a zero-order hold (see module docstring).
+        gripper_width: finger opening (m) locked in the dynamics model (default 0.08).
+    """
+
+    def __init__(
+        self,
+        robot: Any,
+        gain: Any = 50.0,
+        *,
+        method: str = "trapezoid",
+        torque_hold: bool = True,
+        gripper_width: float | None = None,
+    ) -> None:
+        self.dynamics = (
+            robot if isinstance(robot, RigidBodyDynamics) else dynamics_model(robot, gripper_width)
+        )
+        n = self.dynamics.n_joints
+        K = _tensor(gain, "gain").reshape(-1)
+        if K.numel() == 1:
+            K = K.expand(n).clone()
+        if K.shape != (n,) or not bool(torch.isfinite(K).all()) or bool((K <= 0).any()):
+            raise ValueError(
+                f"gain must be a positive scalar or ({n},) positive values, got {gain}"
+            )
+        self.gain = K
+        if method not in ("trapezoid", "euler"):
+            raise ValueError(f"method must be 'trapezoid' or 'euler', got {method!r}")
+        self.method = method
+        self.torque_hold = bool(torque_hold)
+
+    # ---- input checks -----------------------------------------------------------------
+
+    def _check(self, t: Any, q: Any, qd: Any, tau: Any) -> tuple[torch.Tensor, ...]:
+        n = self.dynamics.n_joints
+        q = _tensor(q, "q")
+        qd = _tensor(qd, "qd", q.dtype, q.device)
+        tau = _tensor(tau, "tau_motor", q.dtype, q.device)
+        t = _tensor(t, "t", q.dtype, q.device)
+        for name, x in (("q", q), ("qd", qd), ("tau_motor", tau)):
+            if x.ndim < 2 or x.shape[-1] != n:
+                raise ValueError(f"{name} must have shape (..., T, {n}); got {tuple(x.shape)}")
+        if not (q.shape == qd.shape == tau.shape):
+            raise ValueError(
+                "q, qd and tau_motor must have the same shape (..., T, n); got "
+                f"{tuple(q.shape)}, {tuple(qd.shape)}, {tuple(tau.shape)}"
+            )
+        T = q.shape[-2]
+        if t.ndim < 1 or t.shape[-1] != T:
+            raise ValueError(
+                f"t must have shape (T,) or (..., T) with T = {T} samples (as q); "
+                f"got {tuple(t.shape)}"
+            )
+        try:
+            torch.broadcast_shapes(t.shape[:-1], q.shape[:-2])
+        except RuntimeError:
+            raise ValueError(
+                f"batch shape of t {tuple(t.shape[:-1])} does not broadcast with "
+                f"{tuple(q.shape[:-2])}"
+            ) from None
+        for name, x, td in (("t", t, -1), ("q", q, -2), ("qd", qd, -2), ("tau_motor", tau, -2)):
+            if not bool(torch.isfinite(x).all()):
+                raise ValueError(
+                    f"{name} contains NaN or inf (first at sample {_first_bad(x, td)})"
+                )
+        if T > 1:
+            dt = t.diff(dim=-1)
+            if bool((dt <= 0).any()):
+                k = int(torch.nonzero((dt <= 0).reshape(-1, T - 1).any(0))[0, 0]) + 1
+                raise ValueError(
+                    f"time stamps must be strictly increasing: t[{k}] <= t[{k - 1}] "
+                    "(duplicated or out-of-order samples)"
+                )
+        return t, q, qd, tau
+
+    # ---- run ----------------------------------------------------------------------------
+
+    def run(self, t: Any, q: Any, qd: Any, tau_motor: Any) -> torch.Tensor:
+        """Residuals ``gamma (..., T, n)`` for a recorded series.
+
+        Args:
+            t: time stamps (T,) or (..., T), seconds, strictly increasing.
+            q, qd: joint positions (rad) and velocities (rad/s), (..., T, n).
+            tau_motor: the joint torques applied by the actuators (N m), (..., T, n): the
+                ``B tau`` of the equation of motion (Franka: the measured ``tau_J``).
+        Returns:
+            gamma (..., T, n), ``gamma[..., 0, :] = 0``; it estimates ``tau_ext`` (the joint
+            torques of the external forces, ``J_c^T f``) through a first-order lag ``1/K_I``.
+        """
+        t, q, qd, tau = self._check(t, q, qd, tau_motor)
+        H, C, g = self.dynamics.terms(q, qd)
+        p = _mv(H, qd)
+        model = _mv(C.transpose(-1, -2), qd) - g  # C^T qd - g
+        return self._integrate(t, p, tau, model)
+
+    def run_terms(
+        self, t: Any, p: torch.Tensor, tau: torch.Tensor, model: torch.Tensor
+    ) -> torch.Tensor:
+        """The observer recursion from precomputed ``p = H qd`` and ``C^T qd - g`` (..., T, n)."""
+        return self._integrate(_tensor(t, "t", p.dtype, p.device), p, tau, model)
+
+    def _integrate(
+        self, t: torch.Tensor, p: torch.Tensor, tau: torch.Tensor, model: torch.Tensor
+    ) -> torch.Tensor:
+        T = p.shape[-2]
+        K = self.gain.to(dtype=p.dtype, device=p.device)
+        gamma = torch.zeros_like(p)
+        if T == 1:
+            return gamma
+        dt = t.diff(dim=-1)[..., None]  # (..., T-1, 1)
+        trap = self.method == "trapezoid"
+        mid = 0.5 * (model[..., 1:, :] + model[..., :-1, :]) if trap else model[..., :-1, :]
+        if self.torque_hold or not trap:
+            tq = tau[..., :-1, :]
+        else:
+            tq = 0.5 * (tau[..., 1:, :] + tau[..., :-1, :])
+        incr = (mid + tq) * dt
+        S = torch.cat([torch.zeros_like(incr[..., :1, :]), incr.cumsum(-2)], -2)
+        e = p - p[..., :1, :] - S  # (..., T, n): gamma_k = K (e_k - G_k)
+        dt = dt.expand(*e.shape[:-2], T - 1, 1)
+        G = torch.zeros_like(e[..., 0, :])
+        g_prev = torch.zeros_like(G)
+        out = [g_prev]
+        for k in range(1, T):
+            h = dt[..., k - 1, :]
+            if trap:
+                G = (G + 0.5 * h * g_prev + 0.5 * h * K * e[..., k, :]) / (1.0 + 0.5 * h * K)
+            else:
+                G = G + h * g_prev
+            g_prev = K * (e[..., k, :] - G)
+            out.append(g_prev)
+        return torch.stack(out, -2)
+
+
+def first_order_response(t: Any, x: torch.Tensor, gain: Any, hold: bool = False) -> torch.Tensor:
+    """``y`` with ``ydot = K (x - y)``, ``y_0 = 0``, for a sampled signal ``x (..., T, n)`` at
+    times ``t (T,)``: the ideal (continuous) observer output. Exact for ``x`` linear between
+    samples, or with ``hold=True`` for ``x`` held constant over ``[t_k, t_k+1)`` (as the
+    simulator's contact switches on and off)."""
+    t = _tensor(t, "t", x.dtype, x.device).reshape(-1)
+    K = _tensor(gain, "gain", x.dtype, x.device).reshape(-1)
+    y = torch.zeros_like(x[..., 0, :])
+    out = [y]
+    for k in range(1, x.shape[-2]):
+        h = t[k] - t[k - 1]
+        a = torch.exp(-K * h)
+        x0, x1 = x[..., k - 1, :], x[..., k, :]
+        y = a * y + (1 - a) * x0
+        if not hold:
+            y = y + (x1 - x0) / h * (h - (1 - a) / K)
+        out.append(y)
+    return torch.stack(out, -2)
+
+
+# --------------------------------------------------------------------------------------------
+# simulation
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class JointPDController:
+    """``tau = Kp (q_ref(t) - q) + Kd (qd_ref(t) - qd) + g(q)``: joint PD with gravity
+    compensation. ``q_ref`` is a fixed (..., n) vector or a callable ``t -> (q_ref, qd_ref)``;
+    ``None`` holds the initial configuration. Gains in N m/rad and N m s/rad, scalar or (n,).
+
+    The defaults are softer than Franka's example joint-impedance gains on the wrist: the URDF
+    has no motor (armature) inertia, so the wrist links are ~100x lighter than on the real
+    robot and Franka's wrist damping would make a 1 kHz zero-order-hold loop unstable. These
+    keep ``kd dt / H_jj < 0.2`` and a damping ratio of about 1 at typical poses."""
+
+    kp: Any = (400.0, 400.0, 400.0, 300.0, 100.0, 60.0, 20.0)
+    kd: Any = (40.0, 40.0, 40.0, 25.0, 4.0, 4.0, 1.0)
+    q_ref: Any = None
+
+    def __call__(self, t: float, q: torch.Tensor, qd: torch.Tensor, g: torch.Tensor, q0):
+        kp = _tensor(self.kp, "kp", q.dtype, q.device)
+        kd = _tensor(self.kd, "kd", q.dtype, q.device)
+        if callable(self.q_ref):
+            qr, qdr = self.q_ref(t)
+            qr = _tensor(qr, "q_ref", q.dtype, q.device)
+            qdr = _tensor(qdr, "qd_ref", q.dtype, q.device)
+        else:
+            qr = q0 if self.q_ref is None else _tensor(self.q_ref, "q_ref", q.dtype, q.device)
+            qdr = torch.zeros_like(qr)
+        return kp * (qr - q) + kd * (qdr - qd) + g
+
+
+@dataclass
+class ContactTrajectory:
+    """A simulated series (``...`` = the batch of ``q0``); SI units, base frame.
+
+    ``tau_motor`` is what the controller applied over ``[t_k, t_k+1)``; ``tau_ext = J_c^T f``
+    the true external joint torques at sample k; ``force`` the external force (zero when off),
+    ``contact_point`` its point of application (base frame), ``active`` (T,) the contact
+    interval mask.
+    """
+
+    t: torch.Tensor  # (T,)
+    q: torch.Tensor  # (..., T, n)
+    qd: torch.Tensor
+    qdd: torch.Tensor
+    tau_motor: torch.Tensor
+    tau_ext: torch.Tensor
+    force: torch.Tensor  # (..., T, 3)
+    contact_point: torch.Tensor  # (..., T, 3)
+    active: torch.Tensor  # (T,) bool
+    link: str
+    point_link: torch.Tensor  # (..., 3)
+
+
+def _contact_terms(
+    dyn: RigidBodyDynamics,
+    q: torch.Tensor,
+    body: int,
+    T_body_link: torch.Tensor,
+    point_link: torch.Tensor,
+    wrench: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(tau_ext (..., n), contact point (..., 3), H, nle pieces) for a force/moment at a point."""
+    kin = dyn._kinematics(q)
+    c = dyn._c(q.dtype, q.device)
+    Rb, pb = kin.R[..., body, :, :], kin.p[..., body, :]
+    pl = _mv(T_body_link[:3, :3], point_link) + T_body_link[:3, 3]
+    x = _mv(Rb, pl) + pb  # contact point, base frame
+    z = _mv(kin.R, c["axis"])  # (..., n, 3)
+    lever = x[..., None, :] - kin.p
+    f, m = wrench[..., None, :3], wrench[..., None, 3:]
+    rev = (z * (torch.linalg.cross(lever, f) + m)).sum(-1)
+    pri = (z * f).sum(-1)
+    tau = torch.where(c["prismatic"], pri, rev)
+    mask = torch.arange(dyn.n_joints, device=q.device) <= body
+    return tau * mask, x, kin
+
+
+def simulate_contact_trajectory(
+    robot: Any,
+    q0: Any,
+    duration: float,
+    dt: float = 0.001,
+    controller: Callable | None = None,
+    external_wrench: Any = (0.0, 0.0, -10.0),
+    contact_point_link: tuple[str, Any] = ("panda_link7", (0.0, 0.0, 0.1)),
+    t_on: float = 0.2,
+    t_off: float | None = None,
+    generator: torch.Generator | None = None,
+    *,
+    qd0: Any = None,
+    integrator: str = "rk4",
+    tau_noise_std: Any = 0.0,
+    gripper_width: float | None = None,
+) -> ContactTrajectory:
+    """Simulate the arm under a controller with a known external push, by forward dynamics.
+
+    Args:
+        robot: the :class:`~scope_torch.robot.Robot`.
+        q0: initial joints (..., n); a batch simulates several trajectories at once.
+        duration, dt: seconds; samples at ``t_k = k dt``, ``k = 0..round(duration/dt)``.
+        controller: ``f(t, q, qd, g, q0) -> tau`` (N m); default :class:`JointPDController`
+            holding ``q0`` (PD plus gravity compensation).
+        external_wrench: (3,) force or (6,) ``[force; moment]`` (N, N m) in the base frame,
+            applied by the environment at the contact point, (..., 3 | 6) to vary it by batch.
+        contact_point_link: ``(link name, point (3,) or (..., 3) in that link's frame)``.
+        t_on, t_off: the force acts for ``t_on <= t < t_off`` (``t_off=None``: to the end).
+        generator: for the torque noise.
+        qd0: initial velocities (default zero).
+        integrator: ``"rk4"`` (default) or ``"semi-implicit"`` Euler; the controller torque is
+            a zero-order hold over each step, the external force follows the stage's ``q``.
+        tau_noise_std: white noise (N m, scalar or (n,)) added to the *recorded* ``tau_motor``.
+        gripper_width: finger opening locked in the dynamics model.
+    """
+    dyn = dynamics_model(robot, gripper_width)
+    q0 = robot._as_q(q0, "q0")
+    dtype, device = q0.dtype, q0.device
+    qd = (
+        torch.zeros_like(q0)
+        if qd0 is None
+        else _tensor(qd0, "qd0", dtype, device).expand_as(q0).clone()
+    )
+    if not (dt > 0 and duration > 0 and math.isfinite(dt) and math.isfinite(duration)):
+        raise ValueError(f"duration and dt must be positive, got {duration}, {dt}")
+    if integrator not in ("rk4", "semi-implicit"):
+        raise ValueError(f"integrator must be 'rk4' or 'semi-implicit', got {integrator!r}")
+    link, point = contact_point_link
+    if link not in dyn.link_body:
+        raise ValueError(
+            f"unknown link {link!r}; moving links: {', '.join(sorted(dyn.moving_links()))}"
+        )
+    body = dyn.link_body[link]
+    if body < 0:
+        raise ValueError(f"link {link!r} does not move (before the first joint)")
+    T_bl = torch.as_tensor(dyn.link_T[link]).to(dtype=dtype, device=device)
+    point = _tensor(point, "point", dtype, device)
+    w = _tensor(external_wrench, "external_wrench", dtype, device)
+    if w.shape[-1] == 3:
+        w = torch.cat([w, torch.zeros_like(w)], -1)
+    if w.shape[-1] != 6:
+        raise ValueError(f"external_wrench must be (..., 3) or (..., 6), got {tuple(w.shape)}")
+    ctrl = controller or JointPDController()
+    steps = int(round(duration / dt))
+    t = torch.arange(steps + 1, dtype=dtype, device=device) * dt
+    t_off = math.inf if t_off is None else t_off
+    active = (t >= t_on - 1e-12) & (t < t_off - 1e-12)
+
+    zero_w = torch.zeros_like(w)
+
+    def accel(qs, qds, tau, on, want_g=False):
+        """qdd (and the contact torques, point, gravity) at one state: one kinematics pass."""
+        tau_e, x, kin = _contact_terms(dyn, qs, body, T_bl, point, w if on else zero_w)
+        Ic = kin.I.flip(-3).cumsum(-3).flip(-3)
+        H, M = dyn._H(kin, Ic)
+        if tau is None:  # evaluate the controller at this state first
+            tau = ctrl(float(t[k]), qs, qds, dyn._g(kin, M), q0)
+        nle = dyn._rnea(kin, qds, torch.zeros_like(qds))
+        L = torch.linalg.cholesky(H)
+        qdd = torch.cholesky_solve((tau + tau_e - nle)[..., None], L)[..., 0]
+        return qdd, tau_e, x, tau
+
+    q = q0.clone()
+    rec = {k: [] for k in ("q", "qd", "qdd", "tau", "tau_ext", "x")}
+    for k in range(steps + 1):
+        on = bool(active[k])
+        a1, tau_e, x, tau = accel(q, qd, None, on)
+        for key, v in zip(rec, (q, qd, a1, tau, tau_e, x), strict=True):
+            rec[key].append(v)
+        if k == steps:
+            break
+        if integrator == "semi-implicit":
+            qd = qd + dt * a1
+            q = q + dt * qd
+        else:
+            k1q, k1v = qd, a1
+            k2q = qd + 0.5 * dt * k1v
+            k2v = accel(q + 0.5 * dt * k1q, k2q, tau, on)[0]
+            k3q = qd + 0.5 * dt * k2v
+            k3v = accel(q + 0.5 * dt * k2q, k3q, tau, on)[0]
+            k4q = qd + dt * k3v
+            k4v = accel(q + dt * k3q, k4q, tau, on)[0]
+            q = q + dt / 6 * (k1q + 2 * k2q + 2 * k3q + k4q)
+            qd = qd + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+    out = {k: torch.stack(v, -2) for k, v in rec.items()}
+    tau_rec = out["tau"]
+    std = _tensor(tau_noise_std, "tau_noise_std", dtype, device)
+    if bool((std != 0).any()):
+        gdev = generator.device if generator is not None else device
+        noise = torch.randn(tau_rec.shape, generator=generator, dtype=dtype, device=gdev)
+        tau_rec = tau_rec + std * noise.to(device)
+    f = w[..., :3].expand(*out["x"].shape[:-2], 3)[..., None, :] * active[:, None].to(dtype)
+    return ContactTrajectory(
+        t=t,
+        q=out["q"],
+        qd=out["qd"],
+        qdd=out["qdd"],
+        tau_motor=tau_rec,
+        tau_ext=out["tau_ext"],
+        force=f.expand_as(out["x"]),
+        contact_point=out["x"],
+        active=active,
+        link=link,
+        point_link=point,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# recorded data
+# --------------------------------------------------------------------------------------------
+
+
+def measurement_from_joint_data(
+    robot: Any,
+    t: Any,
+    q: Any,
+    qd: Any,
+    tau_motor: Any,
+    *,
+    gain: Any = 50.0,
+    method: str = "trapezoid",
+    torque_hold: bool = True,
+    gripper_width: float | None = None,
+    tau_ext: Any = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Residual joint torques and the end-effector wrench series from recorded joint data.
+
+    Args:
+        robot: the :class:`~scope_torch.robot.Robot` that recorded the data.
+        t (T,), q, qd, tau_motor (T, n) or (..., T, n): time (s), joint positions (rad),
+            velocities (rad/s) and the actuators' joint torques (N m; Franka: ``tau_J``).
+        gain, method, torque_hold, gripper_width: of the :class:`ResidualObserver`.
+        tau_ext: an external-torque series to use *instead of* the observer (e.g. Franka's own
+            ``tau_ext_hat_filtered``, sign as in the equation of motion: the torques of the
+            external forces on the robot); then only the wrench map runs.
+    Returns:
+        ``(gamma (..., T, n), wrench (..., T, 6))``: the residual and the wrench
+        ``[force; torque]`` applied by the environment at the ee origin, in the ee frame
+        (least squares through ``J_E^T``, :meth:`Robot.ee_wrench_from_joint_torques`).
+    """
+    if tau_ext is None:
+        obs = ResidualObserver(
+            robot, gain, method=method, torque_hold=torque_hold, gripper_width=gripper_width
+        )
+        gamma = obs.run(t, q, qd, tau_motor)
+    else:
+        gamma = _tensor(tau_ext, "tau_ext")
+        qt = _tensor(q, "q")
+        if gamma.shape != qt.shape:
+            raise ValueError(
+                f"tau_ext must have the shape of q {tuple(qt.shape)}, got {tuple(gamma.shape)}"
+            )
+        if not bool(torch.isfinite(gamma).all()):
+            raise ValueError("tau_ext contains NaN or inf")
+        gamma = gamma.to(qt.dtype)
+    qt = _tensor(q, "q", gamma.dtype, gamma.device)
+    wrench = robot.ee_wrench_from_joint_torques(qt, gamma)
+    return gamma, wrench
+
+
+def _window(w: Any, T: int, name: str) -> tuple[int, int]:
+    a, b = (int(x) for x in w)
+    if not (0 <= a < b <= T):
+        raise ValueError(f"{name} window {w} must satisfy 0 <= start < end <= {T} samples")
+    return a, b
+
+
+def arm_measurement_from_joint_data(
+    robot: Any,
+    t: Any,
+    q: Any,
+    qd: Any,
+    tau_motor: Any,
+    obj: Any,
+    steady: tuple[int, int],
+    contact: tuple[int, int],
+    *,
+    T_world_base: Any = None,
+    gripper_width: float = 0.0,
+    floor_var: Any = (1e-8,) * 3 + (1e-10,) * 3,
+    **observer_kw: Any,
+) -> Any:
+    """An :class:`~scope_torch.events.ArmMeasurement` from a recorded series (one event).
+
+    The paper's calibration on the wrench series of :func:`measurement_from_joint_data`:
+    the steady-window mean is the bias, ``Sigma_m = diag(var on the steady window) + floor``;
+    the event wrench is the bias-corrected contact-window mean; ``q``, ``tau_ext`` (the
+    bias-corrected residual, the input of :class:`~scope_torch.cpf_robot.RobotCPF`) and
+    ``T_world_ee`` are taken at the contact window's mean joint vector. Windows are sample
+    ranges ``(start, end)``; the steady window needs >= 2 samples. ``series`` keeps ``t``,
+    ``wrench`` and ``gamma`` (raw), ``bias`` (wrench), ``tau_ext_std`` (per-joint residual std
+    on the steady window: a ``sigma_tau`` for the CPF), ``steady`` and ``contact``.
+    ``obj`` is the grasped object (any object, or None when nothing is held).
+    """
+    from .events import ArmMeasurement
+
+    gamma, wrench = measurement_from_joint_data(robot, t, q, qd, tau_motor, **observer_kw)
+    if gamma.ndim != 2:
+        raise ValueError("arm_measurement_from_joint_data takes one series (T, n)")
+    T = gamma.shape[0]
+    a, b = _window(steady, T, "steady")
+    c, d = _window(contact, T, "contact")
+    if b - a < 2:
+        raise ValueError("the steady window needs at least 2 samples for a variance")
+    bias = wrench[a:b].mean(0)
+    var = ((wrench[a:b] - bias) ** 2).sum(0) / (b - a - 1)
+    cov = torch.diag_embed(var + _tensor(floor_var, "floor_var", var.dtype, var.device))
+    w_evt = (wrench[c:d] - bias).mean(0)
+    qt = _tensor(q, "q", gamma.dtype, gamma.device)
+    q_evt = qt[c:d].mean(0)
+    tau_bias = gamma[a:b].mean(0)
+    tau_evt = (gamma[c:d] - tau_bias).mean(0)
+    tau_std = ((gamma[a:b] - tau_bias) ** 2).sum(0).div(b - a - 1).sqrt()
+    T_wb = (
+        torch.eye(4, dtype=gamma.dtype)
+        if T_world_base is None
+        else _tensor(T_world_base, "T_world_base", gamma.dtype, gamma.device)
+    )
+    T_we = T_wb @ robot.forward_kinematics(q_evt)
+    tt = _tensor(t, "t", gamma.dtype, gamma.device)
+    return ArmMeasurement(
+        T_world_ee=T_we,
+        wrench=w_evt,
+        wrench_cov=cov,
+        object=obj,
+        gripper_width=gripper_width,
+        q=q_evt,
+        tau_ext=tau_evt,
+        series={
+            "t": tt,
+            "wrench": wrench,
+            "gamma": gamma,
+            "tau_ext_std": tau_std,
+            "bias": bias,
+            "steady": torch.tensor([a, b]),
+            "contact": torch.tensor([c, d]),
+        },
+    )

@@ -1,0 +1,226 @@
+"""Tests for scope_torch.observer: the residual observer on simulated contact trajectories."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from scope_torch.events import ArmMeasurement
+from scope_torch.observer import (
+    JointPDController,
+    ResidualObserver,
+    arm_measurement_from_joint_data,
+    first_order_response,
+    measurement_from_joint_data,
+    simulate_contact_trajectory,
+)
+from scope_torch.robot import load_robot
+
+D = torch.float64
+K = 50.0  # observer gain (1/s): time constant 20 ms
+T_ON, T_OFF, DUR, DT = 0.1, 0.45, 0.6, 0.001
+Q0 = torch.tensor(
+    [[0.1, -0.3, 0.2, -2.0, 0.1, 1.8, 0.5], [-0.4, 0.2, -0.3, -1.6, 0.6, 2.2, -0.7]], dtype=D
+)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return load_robot("panda")
+
+
+@pytest.fixture(scope="module")
+def traj(panda):
+    """Two trajectories at once: a push on link 5 (first) and on link 5 at another q."""
+    force = torch.tensor([[3.0, -2.0, -10.0], [-6.0, 4.0, 5.0]], dtype=D)
+    return simulate_contact_trajectory(
+        panda,
+        Q0,
+        DUR,
+        DT,
+        external_wrench=force,
+        contact_point_link=("panda_link5", (0.0, 0.05, -0.1)),
+        t_on=T_ON,
+        t_off=T_OFF,
+    )
+
+
+def test_simulation_is_consistent(panda, traj):
+    assert traj.q.shape == (2, 601, 7) and traj.t.shape == (601,)
+    on = traj.active
+    assert int(on.sum()) == round((T_OFF - T_ON) / DT)
+    # the recorded accelerations satisfy the equation of motion with tau_ext = J_c^T f
+    k = 300
+    lhs = panda.inverse_dynamics(traj.q[:, k], traj.qd[:, k], traj.qdd[:, k])
+    assert torch.allclose(lhs, traj.tau_motor[:, k] + traj.tau_ext[:, k], atol=1e-9)
+    J = panda._dynamics().point_jacobian(traj.q[:, k], "panda_link5", traj.point_link)
+    assert torch.allclose((J.transpose(-1, -2) @ traj.force[:, k, :, None])[..., 0],
+                          traj.tau_ext[:, k], atol=1e-12)  # fmt: skip
+    assert float(traj.tau_ext[:, ~on].abs().max()) == 0.0
+    assert float(traj.tau_ext[:, on].abs().max()) > 1.0
+    # the PD controller holds the arm: the push deflects it by a few mrad
+    assert float((traj.q - Q0[:, None]).abs().max()) < 0.05
+
+
+def test_tracks_tau_ext_with_first_order_lag(panda, traj):
+    gamma = ResidualObserver(panda, K).run(traj.t, traj.q, traj.qd, traj.tau_motor)
+    ideal = first_order_response(traj.t, traj.tau_ext, K, hold=True)
+    scale = float(traj.tau_ext.abs().max())
+    err_ideal = float((gamma - ideal).abs().max())
+    print(f"max |gamma - ideal first-order response| = {err_ideal:.2e} N m (|tau_ext| {scale:.2f})")
+    assert err_ideal < 2e-3 * scale
+    k_on, k_off = round(T_ON / DT), round(T_OFF / DT)
+    # no contact: gamma stays at zero
+    assert float(gamma[:, :k_on].abs().max()) < 1e-9
+    # step response: per joint, gamma / tau_ext follows 1 - exp(-K t) on the dominant joints
+    t = traj.t[k_on : k_on + 150] - T_ON
+    ratio = gamma[:, k_on : k_on + 150] / traj.tau_ext[:, k_on : k_on + 150]
+    dom = traj.tau_ext[:, k_on].abs() > 0.3 * traj.tau_ext[:, k_on].abs().amax(-1, keepdim=True)
+    expected = 1 - torch.exp(-K * t)
+    dev = (ratio - expected[None, :, None]).abs()
+    assert float(dev.permute(0, 2, 1)[dom].max()) < 0.03
+    # after 5 time constants the error is below 1 % of tau_ext
+    k5 = k_on + round(5 / K / DT)
+    rel = (gamma[:, k5:k_off] - traj.tau_ext[:, k5:k_off]).norm(dim=-1) / traj.tau_ext[
+        :, k5:k_off
+    ].norm(dim=-1)
+    assert float(rel.max()) < 0.01
+    # and back to zero 5 time constants after release
+    assert float(gamma[:, k_off + round(5 / K / DT) :].abs().max()) < 0.01 * scale
+
+
+def test_euler_and_per_joint_gain_and_batching(panda, traj):
+    gains = torch.tensor([30.0, 30.0, 40.0, 40.0, 60.0, 60.0, 80.0], dtype=D)
+    g_euler = ResidualObserver(panda, gains, method="euler").run(
+        traj.t, traj.q, traj.qd, traj.tau_motor
+    )
+    ideal = first_order_response(traj.t, traj.tau_ext, gains, hold=True)
+    # Euler's discrete pole (1 - K dt)^k differs from exp(-K t) by ~ K dt |step|
+    scale = float(traj.tau_ext.abs().max())
+    assert float((g_euler - ideal).abs().max()) < 0.1 * scale
+    k_off = round(T_OFF / DT)
+    assert float((g_euler[:, k_off - 1] - traj.tau_ext[:, k_off - 1]).abs().max()) < 0.01 * scale
+    # a batch equals its elements; time stamps may be per-trajectory
+    obs = ResidualObserver(panda, K)
+    g = obs.run(traj.t, traj.q, traj.qd, traj.tau_motor)
+    g1 = obs.run(traj.t, traj.q[1], traj.qd[1], traj.tau_motor[1])
+    assert torch.allclose(g[1], g1, atol=1e-12)
+    g2 = obs.run(traj.t.expand(2, -1), traj.q, traj.qd, traj.tau_motor)
+    assert torch.allclose(g, g2, atol=1e-12)
+
+
+def test_moving_arm_no_contact_stays_zero(panda):
+    """A fast sinusoidal motion without contact: the C^T qd term is needed to keep gamma ~ 0."""
+    q0 = Q0[0]
+    amp = torch.tensor([0.4, 0.3, 0.4, 0.3, 0.5, 0.4, 0.6], dtype=D)
+    w = 2 * math.pi * 1.0
+
+    def ref(t):
+        return q0 + amp * math.sin(w * t), amp * w * math.cos(w * t)
+
+    tr = simulate_contact_trajectory(
+        panda,
+        q0,
+        0.4,
+        DT,
+        controller=JointPDController(q_ref=ref),
+        external_wrench=(0.0, 0.0, 0.0),
+        t_on=10.0,
+    )
+    assert float(tr.qd.abs().max()) > 1.0  # it really moves
+    obs = ResidualObserver(panda, K)
+    gamma = obs.run(tr.t, tr.q, tr.qd, tr.tau_motor)
+    # the trapezoid rule's O(dt^2) error on the model terms, against torques of tens of N m
+    print(f"moving arm: max |gamma| {float(gamma.abs().max()):.1e} N m, "
+          f"max |tau_motor| {float(tr.tau_motor.abs().max()):.1f} N m")  # fmt: skip
+    assert float(gamma.abs().max()) < 1e-4 * float(tr.tau_motor.abs().max())
+    # without the Coriolis term the residual would be far from zero
+    H, C, g = panda._dynamics().terms(tr.q, tr.qd)
+    p = (H @ tr.qd[..., None])[..., 0]
+    wrong = obs.run_terms(tr.t, p, tr.tau_motor, -g)
+    assert float(wrong.abs().max()) > 100 * float(gamma.abs().max())
+
+
+def test_ee_wrench_from_observer(panda):
+    """A push at the ee origin: the observer's wrench converges to the applied force (in E)."""
+    q0 = Q0[0]
+    f = torch.tensor([4.0, -3.0, -8.0], dtype=D)
+    tr = simulate_contact_trajectory(
+        panda,
+        q0,
+        0.3,
+        DT,
+        external_wrench=f,
+        contact_point_link=("panda_ee", (0.0, 0.0, 0.0)),
+        t_on=0.05,
+        tau_noise_std=0.01,
+        generator=torch.Generator().manual_seed(0),
+    )
+    gamma, wrench = measurement_from_joint_data(panda, tr.t, tr.q, tr.qd, tr.tau_motor, gain=K)
+    assert gamma.shape == (301, 7) and wrench.shape == (301, 6)
+    R = panda.forward_kinematics(tr.q[-1])[:3, :3]
+    f_e = R.T @ f
+    assert torch.allclose(wrench[-50:].mean(0)[:3], f_e, atol=0.05)
+    assert float(wrench[-50:].mean(0)[3:].abs().max()) < 0.02
+    assert torch.allclose(wrench, panda.ee_wrench_from_joint_torques(tr.q, gamma))
+    # Franka's own estimate can be passed instead of running the observer
+    g2, w2 = measurement_from_joint_data(panda, tr.t, tr.q, tr.qd, tr.tau_motor, tau_ext=tr.tau_ext)
+    assert torch.equal(g2, tr.tau_ext)
+    assert torch.allclose(w2[-1, :3], R.T @ f, atol=1e-9)
+    # and the paper's calibration gives an ArmMeasurement
+    m = arm_measurement_from_joint_data(
+        panda, tr.t, tr.q, tr.qd, tr.tau_motor, None, steady=(0, 50), contact=(200, 301), gain=K
+    )
+    assert isinstance(m, ArmMeasurement)
+    assert torch.allclose(m.wrench[:3], f_e, atol=0.05)
+    assert m.wrench_cov.shape == (6, 6) and bool((torch.diagonal(m.wrench_cov) > 0).all())
+    assert torch.allclose(m.T_world_ee, panda.forward_kinematics(tr.q[200:].mean(0)))
+    with pytest.raises(ValueError, match="window"):
+        arm_measurement_from_joint_data(
+            panda, tr.t, tr.q, tr.qd, tr.tau_motor, None, steady=(0, 50), contact=(200, 999)
+        )
+
+
+def test_bad_inputs(panda, traj):
+    obs = ResidualObserver(panda, K)
+    t, q, qd, tau = traj.t, traj.q[0], traj.qd[0], traj.tau_motor[0]
+    t_bad = t.clone()
+    t_bad[10] = t_bad[9]
+    with pytest.raises(ValueError, match=r"strictly increasing: t\[10\]"):
+        obs.run(t_bad, q, qd, tau)
+    q_nan = q.clone()
+    q_nan[7, 3] = float("nan")
+    with pytest.raises(ValueError, match="q contains NaN.*sample 7"):
+        obs.run(t, q_nan, qd, tau)
+    with pytest.raises(ValueError, match="tau_motor contains NaN"):
+        obs.run(t, q, qd, torch.full_like(tau, float("nan")))
+    with pytest.raises(ValueError, match="T = 601"):
+        obs.run(t[:-1], q, qd, tau)
+    with pytest.raises(ValueError, match="same shape"):
+        obs.run(t, q, qd[:-1], tau)
+    with pytest.raises(ValueError, match=r"\(\.\.\., T, 7\)"):
+        obs.run(t, q[:, :6], qd, tau)
+    with pytest.raises(ValueError, match="gain"):
+        ResidualObserver(panda, -1.0)
+    with pytest.raises(ValueError, match="gain"):
+        ResidualObserver(panda, [1.0, 2.0])
+    with pytest.raises(ValueError, match="method"):
+        ResidualObserver(panda, K, method="rk4")
+    with pytest.raises(ValueError, match="unknown link"):
+        simulate_contact_trajectory(panda, Q0[0], 0.01, contact_point_link=("nope", (0, 0, 0)))
+    with pytest.raises(ValueError, match="does not move"):
+        simulate_contact_trajectory(
+            panda, Q0[0], 0.01, contact_point_link=("panda_link0", (0, 0, 0))
+        )
+    # a single sample is valid: gamma = 0
+    assert float(obs.run(t[:1], q[:1], qd[:1], tau[:1]).abs().max()) == 0.0
