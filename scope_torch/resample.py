@@ -16,6 +16,8 @@ def normalize_log_weights(log_w: torch.Tensor, dim: int = -1) -> torch.Tensor:
     allbad = bad.all(dim=dim, keepdim=True)
     log_w = torch.where(bad, torch.full_like(log_w, -torch.inf), log_w)
     log_w = torch.where(allbad, torch.zeros_like(log_w), log_w)
+    # shift by the row maximum first: exact in float32 even for log-weights of size 1e4
+    log_w = log_w - log_w.amax(dim=dim, keepdim=True)
     return log_w - torch.logsumexp(log_w, dim=dim, keepdim=True)
 
 

@@ -1,0 +1,1212 @@
+"""Exact, batched, differentiable non-negative least squares for the friction-cone fit.
+
+Two solvers, both exact (no approximation beyond floating-point rounding), both batched over
+arbitrary leading dimensions with no Python loop over batch elements, both differentiable:
+
+:func:`nnls`
+    The general weighted problem ``min_{x >= 0} (A x - b)^T W (A x - b)`` with ``W`` diagonal
+    or a full SPD matrix. A batched Lawson-Hanson active-set method run in lock-step over the
+    batch with 0/1 masks (the Python loop is over *iterations* only; converged problems leave
+    the working set). Each iteration factors the column-scaled normal matrix restricted to
+    every problem's passive set with a vectorised Cholesky; a column whose pivot shows it to be
+    (numerically) dependent on the passive set is rejected, as in Lawson & Hanson's original
+    test. The solution on the final passive set gets one step of iterative refinement on the
+    true residual, and the cost is evaluated from the residual (not from the expanded quadratic
+    form), so it is accurate even when it is tiny. Gradients: the solution is recomputed on the
+    final active set with a differentiable solve, so ``cost`` gradients with respect to ``A``,
+    ``b`` and ``W`` follow from the envelope theorem and ``x`` gradients are those of the
+    least-squares solution on the active set (implicit differentiation), defined where strict
+    complementarity holds.
+
+:func:`cone_nnls` / :func:`cone_nnls_from_frame`
+    The friction-cone fit of a point contact, ``min_{alpha >= 0} (w - G E alpha)^T W
+    (w - G E alpha)`` with ``G`` the ``6 x 3`` contact wrench basis and ``E`` the ``3 x N_f``
+    cone edges. With ``M = G^T W G`` and ``c = G^T W w`` it is the ``M``-metric projection of
+    ``f* = M^{-1} c`` onto the polyhedral cone ``{E alpha}``, whose optimum is ``f*`` itself
+    (if inside the cone), or the projection onto one face (two adjacent edges), one edge, or
+    the apex. Every candidate is a closed-form 3x3 / 2x2 / 1-D projection; the solver evaluates
+    all of them for the whole batch and keeps the valid one with the largest gain (by
+    convexity, the global optimum), refines it once on the true residual and certifies its KKT
+    conditions. No iteration, no ``torch.linalg`` call per problem: a few small shared matrix
+    products and float elementwise ops on a structure-of-arrays layout, in cache-sized chunks.
+
+Implementation note: in this CPU build of PyTorch, comparisons, ``where``, bool casts and
+``argmax`` over a leading dimension are several times slower than float arithmetic, so the
+kernels build their masks as exact 0/1 floats from ``sign``/``clamp`` and reduce with
+``amax``/``amin``.
+
+Conventions: batch dimensions first, broadcast against each other; dtype and device come from
+the inputs and must agree (nothing is cast); float32 and float64 both work. Input checks
+(``check=True``, the default) raise ``ValueError`` naming the argument; they cost about one
+reduction per tensor (plus a batched Cholesky for a full weight matrix) and can be turned off
+in hot loops with ``check=False``.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+import weakref
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "ConeNNLSResult",
+    "cone_nnls",
+    "cone_nnls_from_frame",
+    "contact_wrench_basis",
+    "friction_cone_edges",
+    "nnls",
+]
+
+# Problems per chunk in the structure-of-arrays kernels: large enough to amortise the per-op
+# overhead of eager PyTorch, small enough for the working set to stay near the L2 cache
+# (tuned on a 2-core Sapphire Rapids: ~16k float32 / ~8k float64 problems per thread).
+_CONE_CHUNK = {torch.float32: 16384, torch.float64: 8192}  # per intra-op thread
+_NNLS_CHUNK = 8192
+
+
+def _cone_chunk(dtype: torch.dtype) -> int:
+    return _CONE_CHUNK[dtype] * max(1, min(torch.get_num_threads(), 4))
+
+
+class ConeNNLSResult(NamedTuple):
+    """Result of :func:`cone_nnls`.
+
+    Attributes:
+        alpha: ``(..., N_f)`` non-negative edge coefficients.
+        force: ``(..., 3)`` the contact force ``E alpha`` in the contact frame.
+        cost: ``(...,)`` the weighted residual ``(w - G E alpha)^T W (w - G E alpha)``.
+    """
+
+    alpha: Tensor
+    force: Tensor
+    cost: Tensor
+
+
+# --------------------------------------------------------------------------------------------
+# input checks
+
+
+def _as_tensor(x, name: str) -> Tensor:
+    if not isinstance(x, Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if x.dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"{name} must be float32 or float64, got {x.dtype}")
+    return x
+
+
+def _same_kind(ref: Tensor, ref_name: str, **others: Tensor | None) -> None:
+    for name, t in others.items():
+        if t is None:
+            continue
+        if t.dtype != ref.dtype:
+            raise ValueError(f"{name} has dtype {t.dtype} but {ref_name} has {ref.dtype}")
+        if t.device != ref.device:
+            raise ValueError(f"{name} is on {t.device} but {ref_name} is on {ref.device}")
+
+
+def _check_finite(name: str, t: Tensor | None) -> None:
+    # one reduction: NaN/inf make the sum non-finite (an overflowing sum of finite values is
+    # re-checked elementwise)
+    if t is None or t.numel() == 0 or bool(torch.isfinite(t.sum())):
+        return
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} contains NaN or inf")
+
+
+def _weight_is_full(weight: Tensor, m: int, weight_kind: str) -> bool:
+    if weight_kind == "diagonal":
+        return False
+    if weight_kind == "full":
+        return True
+    if weight_kind != "auto":
+        raise ValueError(f"weight_kind must be 'auto', 'diagonal' or 'full', got {weight_kind!r}")
+    return weight.ndim >= 2 and tuple(weight.shape[-2:]) == (m, m)
+
+
+def _check_weight(weight: Tensor, m: int, full: bool, check: bool) -> None:
+    if full:
+        if weight.ndim < 2 or tuple(weight.shape[-2:]) != (m, m):
+            raise ValueError(
+                f"weight must be (..., {m}) or (..., {m}, {m}), got {tuple(weight.shape)}"
+            )
+    elif weight.ndim < 1 or weight.shape[-1] != m:
+        raise ValueError(f"weight must be (..., {m}) or (..., {m}, {m}), got {tuple(weight.shape)}")
+    if not check:
+        return
+    _check_finite("weight", weight)
+    if not full:
+        if weight.numel() and not bool(weight.amin() > 0):
+            raise ValueError("weight (diagonal of W) must be strictly positive")
+        return
+    wt = weight.transpose(-1, -2)
+    scale = weight.abs().amax(dim=(-1, -2), keepdim=True)
+    tol = 1e3 * torch.finfo(weight.dtype).eps * scale
+    if not bool(((weight - wt).abs() <= tol).all()):
+        raise ValueError("weight (full W) must be symmetric")
+    info = torch.linalg.cholesky_ex(0.5 * (weight + wt))[1]
+    if bool((info != 0).any()):
+        raise ValueError("weight (full W) must be positive definite")
+
+
+def _whiten_full(weight: Tensor) -> Tensor:
+    """``L^T`` with ``W = L L^T`` (W symmetrised), so ``r^T W r = |L^T r|^2``."""
+    L = torch.linalg.cholesky_ex(0.5 * (weight + weight.transpose(-1, -2)))[0]
+    return L.transpose(-1, -2)
+
+
+def _nonneg(x: Tensor) -> Tensor:
+    """Exact 0/1 float indicator of ``x >= 0`` from fast float ops (in this CPU build,
+    comparisons, ``where`` and bool casts are several times slower than float arithmetic)."""
+    return (torch.sign(x) + 1.0).clamp_max_(1.0)
+
+
+def _needs_grad(*ts: Tensor | None) -> bool:
+    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in ts)
+
+
+# --------------------------------------------------------------------------------------------
+# geometry helpers
+
+
+def friction_cone_edges(
+    mu: float | Tensor,
+    n_f: int = 8,
+    *,
+    dtype: torch.dtype | None = None,
+    device: torch.device | str | None = None,
+) -> Tensor:
+    """Edges of the polyhedral friction cone in the contact frame.
+
+    ``f_i = (mu sin(2 pi i / n_f), mu cos(2 pi i / n_f), -1)``, ``i = 0..n_f-1``, in a contact
+    frame whose z axis is the outward surface normal (a contact only pushes into the surface).
+    The edges go around the cone in order, as :func:`cone_nnls` requires.
+
+    Args:
+        mu: friction coefficient, a positive float or a tensor ``(...,)`` of them.
+        n_f: number of edges (>= 1; the cone is a proper 3-D cone for ``n_f >= 3``).
+        dtype, device: of the result (default: ``mu``'s if it is a tensor, else torch's
+            default dtype on the CPU).
+
+    Returns:
+        ``(3, n_f)``, or ``(..., 3, n_f)`` for a tensor ``mu`` of shape ``(...,)``.
+    """
+    if int(n_f) != n_f or n_f < 1:
+        raise ValueError(f"n_f must be a positive integer, got {n_f}")
+    n_f = int(n_f)
+    if isinstance(mu, Tensor):
+        dtype = mu.dtype if dtype is None else dtype
+        device = mu.device if device is None else device
+        mu_t = mu.to(dtype=dtype, device=device)
+    else:
+        mu_t = torch.tensor(float(mu), dtype=dtype, device=device)
+    if not mu_t.is_floating_point():
+        raise ValueError(f"mu must be a floating-point value, got {mu_t.dtype}")
+    if not bool((torch.isfinite(mu_t) & (mu_t > 0)).all()):
+        raise ValueError("mu must be finite and > 0")
+    i = torch.arange(n_f, dtype=torch.float64, device=mu_t.device)
+    th = (2.0 * math.pi / n_f) * i
+    # exact zeros where the angle is a multiple of pi/2 (sin(pi) = 1.2e-16 otherwise)
+    sin = torch.sin(th)
+    cos = torch.cos(th)
+    sin = torch.where(sin.abs() < 1e-12, 0.0, sin).to(mu_t.dtype)
+    cos = torch.where(cos.abs() < 1e-12, 0.0, cos).to(mu_t.dtype)
+    mu_e = mu_t[..., None]
+    z = torch.full(mu_e.shape[:-1] + (n_f,), -1.0, dtype=mu_t.dtype, device=mu_t.device)
+    return torch.stack((mu_e * sin, mu_e * cos, z), dim=-2)
+
+
+def _skew(p: Tensor) -> Tensor:
+    x, y, z = p.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack((o, -z, y, z, o, -x, -y, x, o), dim=-1).reshape(*p.shape[:-1], 3, 3)
+
+
+def contact_wrench_basis(R: Tensor, p: Tensor) -> Tensor:
+    """Wrench basis ``G = [R; [p]x R]`` of a point contact, ``(..., 6, 3)``.
+
+    A contact-frame force ``f`` produces the wrench ``G f = [R f; p x (R f)]`` (force first,
+    torque about the measurement frame's origin), where ``R (..., 3, 3)`` rotates contact-frame
+    vectors into the measurement frame and ``p (..., 3)`` is the contact point in it.
+    """
+    R = _as_tensor(R, "R")
+    p = _as_tensor(p, "p")
+    _same_kind(R, "R", p=p)
+    if R.ndim < 2 or tuple(R.shape[-2:]) != (3, 3):
+        raise ValueError(f"R must be (..., 3, 3), got {tuple(R.shape)}")
+    if p.ndim < 1 or p.shape[-1] != 3:
+        raise ValueError(f"p must be (..., 3), got {tuple(p.shape)}")
+    try:
+        batch = torch.broadcast_shapes(R.shape[:-2], p.shape[:-1])
+    except RuntimeError as exc:
+        raise ValueError(f"batch dimensions of R and p do not broadcast: {exc}") from None
+    R = R.expand(*batch, 3, 3)
+    return torch.cat((R, _skew(p.expand(*batch, 3)) @ R), dim=-2)
+
+
+# --------------------------------------------------------------------------------------------
+# general NNLS: batched Lawson-Hanson in lock-step
+
+
+def _first_max(v: Tensor, desc: Tensor) -> Tensor:
+    """One-hot (float, ``(n, b)``) of the first maximum of ``v`` over dim 0; ``desc`` is
+    ``n, n-1, .., 1`` as an ``(n, 1)`` column. Float arithmetic only (see :func:`_nonneg`)."""
+    n = v.shape[0]
+    mx = v.amax(0)
+    key = (1.0 - torch.sign(mx - v)).mul_(desc)
+    first = n - key.amax(0)  # index of the first maximum, as a float
+    return 1.0 - (desc - (n - first)).abs_().clamp_max_(1.0)
+
+
+def _masked_chol_solve(Qs: Tensor, cs: Tensor, P: Tensor) -> tuple[Tensor, Tensor]:
+    """Solve ``Qs[P, P] z[P] = cs[P]``, ``z[~P] = 0``, for a batch in SoA layout.
+
+    ``Qs (n, n, b)`` symmetric with unit diagonal, ``cs (n, b)``, ``P (n, b)`` a 0/1 float
+    mask. Rows and columns outside ``P`` act as the identity (applied column by column, without
+    forming the masked matrix), so the factorisation is block-diagonal. Returns ``z (n, b)``
+    and the smallest Cholesky pivot over ``P`` (``(b,)``): the squared sine of the angle
+    between some passive column and the span of the preceding ones, which flags a
+    (numerically) dependent passive set. No autograd (in-place writes).
+    """
+    n, _, b = Qs.shape
+    L = torch.empty(n, n, b, dtype=Qs.dtype, device=Qs.device)
+    piv_min = torch.ones_like(cs[0])
+    tiny = torch.finfo(Qs.dtype).tiny
+    for j in range(n):
+        v = Qs[j:, j] * (P[j] * P[j:])  # masked column j (rows j..n-1)
+        v[0] += 1.0 - P[j]
+        if j:
+            v -= (L[j:, :j] * L[j, :j].unsqueeze(0)).sum(1)
+        torch.minimum(piv_min, v[0] + (1.0 - P[j]) * 2.0, out=piv_min)
+        L[j:, j] = v / v[0].clamp_min(tiny).sqrt()
+    diag = torch.diagonal(L, dim1=0, dim2=1).T  # (n, b)
+    y = torch.empty_like(cs)
+    rhs = cs * P
+    for j in range(n):
+        acc = rhs[j] if j == 0 else rhs[j] - (L[j, :j] * y[:j]).sum(0)
+        y[j] = acc / diag[j]
+    z = torch.empty_like(cs)
+    for j in range(n - 1, -1, -1):
+        acc = y[j] if j == n - 1 else y[j] - (L[j + 1 :, j] * z[j + 1 :]).sum(0)
+        z[j] = acc / diag[j]
+    # a dependent (rejected) passive set can overflow; its z is discarded, keep it finite so
+    # that the arithmetic masks (0 * z) stay exact
+    z.mul_(P).nan_to_num_(0.0, 0.0, 0.0)
+    return z, piv_min
+
+
+def _lawson_hanson(
+    Qs: Tensor, cs: Tensor, bnorm: Tensor, max_iter: int
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Lock-step Lawson-Hanson on ``min 1/2 y^T Qs y - cs^T y, y >= 0`` (SoA: ``(n, n, b)``).
+
+    ``Qs`` is the column-scaled normal matrix (unit diagonal, zero for zero columns), ``bnorm``
+    the whitened norm of ``b`` (sets the optimality tolerance). Masks are 0/1 floats and every
+    branch is arithmetic; problems that reach the KKT point leave the working set. Returns the
+    final passive set ``P (n, b)`` (float), the iterate ``y (n, b)`` and a ``(b,)`` float flag
+    of the problems that reached the KKT point.
+    """
+    n, _, b = Qs.shape
+    dt, dev = Qs.dtype, Qs.device
+    eps = torch.finfo(dt).eps
+    big = torch.finfo(dt).max
+    tiny = torch.finfo(dt).tiny
+    tau = 16.0 * n * eps  # dependence threshold on the (squared-sine) Cholesky pivot
+    desc = torch.arange(n, 0, -1, dtype=dt, device=dev)[:, None]
+    P_out = torch.zeros(n, b, dtype=dt, device=dev)
+    x_out = torch.zeros_like(P_out)
+    conv_out = torch.zeros(b, dtype=dt, device=dev)
+    alive = torch.arange(b, device=dev)
+    P = torch.zeros_like(P_out)
+    banned = torch.zeros_like(P)
+    x = torch.zeros_like(P)
+    need_add = torch.ones(b, dtype=dt, device=dev)
+    active = torch.ones_like(need_add)
+    for _ in range(max_iter):
+        # optimality check and column entry for the problems whose last solve was feasible
+        grad = cs.clone()
+        for j in range(n):
+            grad.addcmul_(Qs[:, j], x[j], value=-1.0)  # minus the gradient, (n, b)
+        tol = (10.0 * n * eps) * (bnorm + x.abs().sum(0))
+        cand = (1.0 - P) * (1.0 - banned) * torch.sign(torch.relu(grad - tol))
+        has = cand.amax(0)
+        active = active * (1.0 - need_add * (1.0 - has))
+        n_active = int(active.sum())
+        if n_active == 0 or n_active < 0.7 * active.shape[0]:  # retire the converged problems
+            done = (active == 0).nonzero()[:, 0]  # (retired: their state no longer changes)
+            gi = alive[done]
+            P_out[:, gi] = P[:, done]
+            x_out[:, gi] = x[:, done]
+            conv_out[gi] = 1.0
+            if n_active == 0:
+                break
+            keep = (active > 0).nonzero()[:, 0]
+            alive = alive[keep]
+            Qs, cs, bnorm = Qs[:, :, keep], cs[:, keep], bnorm[keep]
+            P, banned, x = P[:, keep], banned[:, keep], x[:, keep]
+            grad, cand = grad[:, keep], cand[:, keep]
+            need_add, active, has = need_add[keep], active[keep], has[keep]
+        adding = need_add * active * has
+        oh = _first_max(grad * cand - big * (1.0 - cand), desc) * adding
+        P = P + oh
+        z, piv_min = _masked_chol_solve(Qs, cs, P)
+        # Lawson-Hanson's entry test: the new column must be independent and enter positively
+        bad_entry = torch.maximum(_nonneg(tau - piv_min), _nonneg(-(z * oh).sum(0)))
+        reject = adding * bad_entry
+        rej = oh * reject
+        P = P - rej
+        banned = torch.maximum(banned, rej)
+        upd = active * (1.0 - reject)
+        neg = P * _nonneg(-z)  # passive variables that the solve drove to <= 0
+        feas = 1.0 - neg.amax(0)
+        accept = upd * feas
+        inner = upd - accept
+        # inner loop step: move towards z until the first passive variable hits zero
+        den = ((x - z) * neg + (1.0 - neg)).clamp_min_(tiny)  # x - z >= 0 where neg
+        ratio = (x * neg) / den + big * (1.0 - neg)
+        step = ratio.amin(0).clamp_max_(1.0)  # in [0, 1] for inner steps; finite elsewhere
+        kmin = _first_max(-ratio, desc)
+        xn = x + step * (z - x)
+        drop = P * torch.maximum(_nonneg(-xn), kmin)
+        x_inner = (1.0 - drop) * xn * P
+        x = accept * z + inner * x_inner + (1.0 - accept - inner) * x
+        P = P - inner * drop
+        banned = banned * (1.0 - accept)
+        need_add = need_add + upd * (accept - need_add)
+    else:  # max_iter reached: the problems still alive keep their last feasible iterate
+        P_out[:, alive] = P
+        x_out[:, alive] = x
+        conv_out[alive] = 1.0 - active
+    return P_out, x_out, conv_out
+
+
+def nnls(
+    A: Tensor,
+    b: Tensor,
+    weight: Tensor | None = None,
+    max_iter: int | None = None,
+    *,
+    weight_kind: str = "auto",
+    check: bool = True,
+) -> tuple[Tensor, Tensor]:
+    """Batched weighted non-negative least squares, exact and differentiable.
+
+    Minimises ``(A x - b)^T W (A x - b)`` over ``x >= 0`` for every problem of the batch.
+
+    Args:
+        A: ``(..., m, n)``.
+        b: ``(..., m)``.
+        weight: ``None`` (``W = I``), ``(..., m)`` the diagonal of ``W`` (positive), or
+            ``(..., m, m)`` a full symmetric positive definite ``W``. Leading dimensions of
+            ``A``, ``b`` and ``weight`` broadcast.
+        max_iter: bound on the lock-step active-set iterations (one batched factorisation
+            each); default ``max(30, 6 n)``. Problems not converged by then keep their last
+            feasible iterate, with a ``RuntimeWarning``.
+        weight_kind: ``"auto"`` (a weight whose last two dims are ``(m, m)`` is a full matrix),
+            ``"diagonal"`` or ``"full"``.
+        check: validate shapes, finiteness and ``W`` (one ``isfinite().all()`` per tensor plus,
+            for a full ``W``, a batched Cholesky). ``False`` skips the value checks.
+
+    Returns:
+        ``x (..., n)`` with ``x >= 0`` and ``cost (...,)`` the weighted squared residual, in the
+        inputs' dtype. float32 problems are solved in float64 internally (the active-set
+        decisions work on the normal equations, whose conditioning float32 cannot resolve).
+
+    Rank deficiency: a column entering the passive set is rejected as dependent when its
+    Cholesky pivot (the squared sine of its angle to the span of the passive columns, in the
+    column-scaled normal matrix) is below ``16 n eps`` -- a sine below ~1.7e-7 in float64.
+    Exactly (to rounding) dependent columns are handled like scipy's Householder test; for
+    columns dependent only to within ~1e-7 (e.g. a rank-deficient matrix perturbed at that
+    level) the exact optimum may need coefficients ~1/sine, which this normal-equation
+    solver cannot resolve, and it returns the (higher-cost) solution without them.
+
+    The active set is found without autograd; ``x`` is then recomputed on it with a
+    differentiable solve, so gradients of ``cost`` (envelope theorem) and of ``x`` (implicit
+    differentiation on the active set) flow to ``A``, ``b`` and ``weight``.
+    """
+    A = _as_tensor(A, "A")
+    b = _as_tensor(b, "b")
+    if weight is not None:
+        weight = _as_tensor(weight, "weight")
+    _same_kind(A, "A", b=b, weight=weight)
+    if A.ndim < 2:
+        raise ValueError(f"A must be (..., m, n), got {tuple(A.shape)}")
+    m, n = A.shape[-2:]
+    if b.ndim < 1 or b.shape[-1] != m:
+        raise ValueError(f"b must be (..., {m}) to match A (..., {m}, {n}), got {tuple(b.shape)}")
+    full = weight is not None and _weight_is_full(weight, m, weight_kind)
+    if weight is not None:
+        _check_weight(weight, m, full, check)
+    try:
+        batch = torch.broadcast_shapes(
+            A.shape[:-2],
+            b.shape[:-1],
+            () if weight is None else weight.shape[: weight.ndim - (2 if full else 1)],
+        )
+    except RuntimeError as exc:
+        raise ValueError(f"batch dimensions of A, b and weight do not broadcast: {exc}") from None
+    if check:
+        _check_finite("A", A)
+        _check_finite("b", b)
+    if max_iter is None:
+        max_iter = max(30, 6 * n)
+
+    if full:  # whiten: W = L L^T, so (A x - b)^T W (A x - b) = |L^T A x - L^T b|^2
+        Lt = _whiten_full(weight)
+        A = Lt @ A
+        b = (Lt @ b.unsqueeze(-1)).squeeze(-1)
+        weight = None
+        batch = torch.broadcast_shapes(batch, A.shape[:-2], b.shape[:-1])
+
+    B = math.prod(batch)
+    Af = A.expand(*batch, m, n).reshape(B, m, n)
+    bf = b.expand(*batch, m).reshape(B, m)
+    wf = None if weight is None else weight.expand(*batch, m).reshape(B, m)
+    if B == 0 or n == 0:
+        x = Af.new_zeros(B, n)
+        r = bf
+        cost = (r * r).sum(-1) if wf is None else (wf * r * r).sum(-1)
+        return x.reshape(*batch, n), cost.reshape(batch)
+
+    # --- active set, solution and cost per chunk in SoA layout (no autograd), in float64:
+    # the normal equations square the conditioning, which float32 cannot afford
+    out_dtype, wk = A.dtype, torch.float64
+    wf_ = torch.ones_like(bf) if wf is None else wf
+    x = torch.empty(B, n, dtype=wk, device=A.device)
+    cost = torch.empty(B, dtype=wk, device=A.device)
+    P = torch.empty(B, n, dtype=torch.bool, device=A.device)
+    converged = torch.empty(B, dtype=torch.bool, device=A.device)
+    with torch.no_grad():
+        Ad, bd, wd = Af.detach().to(wk), bf.detach().to(wk), wf_.detach().to(wk)
+        for s in range(0, B, _NNLS_CHUNK):
+            e = min(B, s + _NNLS_CHUNK)
+            xc, cc, Pc, conv = _nnls_chunk(
+                Ad[s:e].permute(1, 2, 0).contiguous(),
+                bd[s:e].T.contiguous(),
+                wd[s:e].T.contiguous(),
+                max_iter,
+            )
+            x[s:e] = xc.T
+            cost[s:e] = cc
+            P[s:e] = Pc.T > 0.5
+            converged[s:e] = conv > 0.5
+    if not bool(converged.all()):
+        warnings.warn(
+            f"nnls: {int((~converged).sum())} of {B} problems did not reach the KKT point in "
+            f"max_iter={max_iter} iterations; their last feasible iterate is returned",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    if _needs_grad(A, b, weight):
+        # recompute the solution on the final active set with a differentiable solve; the
+        # (refined) values stay those found above, the gradients are the solve's
+        A64 = Af.to(wk).permute(1, 2, 0)
+        b64 = bf.to(wk).T
+        w64 = wf_.to(wk).T
+        xd = _solve_on_active_set(A64, b64, w64, P.T.to(wk))
+        x = xd + (x.T - xd).detach()
+        r = b64 - (A64 * x.unsqueeze(0)).sum(1)
+        cost = (w64 * r * r).sum(0)
+        x = x.T
+    x = x.to(out_dtype).reshape(*batch, n)
+    return x, cost.to(out_dtype).reshape(batch)
+
+
+def _nnls_chunk(
+    A: Tensor, b: Tensor, w: Tensor, max_iter: int
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """NNLS for a chunk in SoA layout: ``A (m, n, c)``, ``b (m, c)``, ``w (m, c)`` weights.
+
+    Normal equations with unit column scaling, lock-step Lawson-Hanson, then one step of
+    iterative refinement on the true residual (semi-normal equations) on the final passive
+    set, and the cost from the residual. Returns ``x (n, c)``, ``cost (c,)``, the passive
+    set ``P (n, c)`` and the converged flag (0/1 floats).
+    """
+    m, n, _ = A.shape
+    WA = A * w.unsqueeze(1)
+    Q = torch.zeros(n, n, A.shape[2], dtype=A.dtype, device=A.device)
+    for k in range(m):
+        Q.addcmul_(WA[k].unsqueeze(1), A[k].unsqueeze(0))
+    c = (WA * b.unsqueeze(1)).sum(0)
+    dq = torch.diagonal(Q, dim1=0, dim2=1).T  # (n, c)
+    pos = torch.sign(dq)  # zero columns keep scale 1
+    d = pos * dq.clamp_min(torch.finfo(A.dtype).tiny).rsqrt() + (1.0 - pos)
+    Qs = Q * (d.unsqueeze(1) * d.unsqueeze(0))
+    bnorm = (w * b * b).sum(0).sqrt()
+    P, y, conv = _lawson_hanson(Qs, c * d, bnorm, max_iter)
+    x = y * d
+    r = b - (A * x.unsqueeze(0)).sum(1)
+    g = (WA * r.unsqueeze(1)).sum(0)
+    dy, _ = _masked_chol_solve(Qs, g * d, P)
+    x = (x + dy * d).clamp_min_(0.0)
+    r = b - (A * x.unsqueeze(0)).sum(1)
+    return x, (w * r * r).sum(0), P, conv
+
+
+def _solve_on_active_set(A: Tensor, b: Tensor, w: Tensor, P: Tensor) -> Tensor:
+    """Differentiable least-squares solution on the passive set ``P (n, c)`` (0/1 floats),
+    zero elsewhere; SoA ``A (m, n, c)``, ``b, w (m, c)``.
+
+    Column-scaled normal equations and a functional (autograd-friendly) Cholesky, column by
+    column over ``(c,)``-rows, with the rows and columns outside ``P`` replaced by the identity.
+    """
+    m, n, _ = A.shape
+    WA = A * w.unsqueeze(1)
+    Q = (WA.unsqueeze(2) * A.unsqueeze(1)).sum(0)  # (n, n, c)
+    c = (WA * b.unsqueeze(1)).sum(0)
+    dq = torch.diagonal(Q, dim1=0, dim2=1).T.detach()
+    pos = torch.sign(dq)
+    d = pos * dq.clamp_min(torch.finfo(A.dtype).tiny).rsqrt() + (1.0 - pos)
+    PP = P.unsqueeze(1) * P.unsqueeze(0)
+    eye = torch.eye(n, dtype=A.dtype, device=A.device).unsqueeze(-1)
+    Qm = Q * (d.unsqueeze(1) * d.unsqueeze(0)) * PP + eye * (1.0 - PP)
+    rhs = c * d * P
+    tiny = torch.finfo(A.dtype).tiny
+    cols: list[Tensor] = []  # cols[k] = L[k:, k]
+    for j in range(n):
+        v = Qm[j:, j]
+        for k in range(j):
+            v = v - cols[k][j - k :] * cols[k][j - k]
+        cols.append(v / v[0].clamp_min(tiny).sqrt())
+    y: list[Tensor] = []
+    for j in range(n):
+        acc = rhs[j]
+        for k in range(j):
+            acc = acc - cols[k][j - k] * y[k]
+        y.append(acc / cols[j][0])
+    z: list[Tensor] = [rhs[0]] * n
+    for j in range(n - 1, -1, -1):
+        acc = y[j]
+        for k in range(j + 1, n):
+            acc = acc - cols[j][k - j] * z[k]
+        z[j] = acc / cols[j][0]
+    return torch.stack(z) * d * P
+
+
+# --------------------------------------------------------------------------------------------
+# friction-cone NNLS: closed-form candidate enumeration
+
+# the six unique entries of a symmetric 3x3 matrix, in the order used by the SoA kernels
+_IA = (0, 0, 0, 1, 1, 2)
+_IB = (0, 1, 2, 1, 2, 2)
+
+
+def _quad_coeffs(e: Tensor, f: Tensor) -> Tensor:
+    """Coefficients ``k`` with ``e^T M f = k . M6`` for ``M6 = [m00 m01 m02 m11 m12 m22]``;
+    ``e, f (3, N)`` -> ``(N, 6)``."""
+    cols = []
+    for i, j in zip(_IA, _IB, strict=True):
+        cols.append(e[i] * f[j] + e[j] * f[i] if i != j else e[i] * f[j])
+    return torch.stack(cols, -1)
+
+
+def _cone_geometry(E: Tensor, check: bool) -> dict[str, Tensor]:
+    """Face normals, orientation and triangle-fan data of cones ``E (..., 3, N)``, N >= 3."""
+    N = E.shape[-1]
+    En = E.roll(-1, -1)
+    nraw = torch.linalg.cross(E, En, dim=-2)  # e_i x e_{i+1}, (..., 3, N)
+    sig = torch.sign((nraw * E.sum(-1, keepdim=True)).sum(-2).sum(-1))  # (...,)
+    nrm = nraw * sig[..., None, None]  # inward face normals
+    e0 = E[..., :, :1].expand_as(E)
+    fan = torch.linalg.cross(e0, E, dim=-2) * sig[..., None, None]  # sig e_0 x e_i
+    Dabs = (E[..., :, :1] * nrm).sum(-2)[..., 1 : N - 1]  # |e_0 . (e_i x e_{i+1})|, i=1..N-2
+    if check:
+        # ordered, pointed, strictly convex: every edge strictly inside every face's halfspace
+        # except the face's own two edges
+        dots = (nrm.unsqueeze(-1) * E.unsqueeze(-2)).sum(-3)  # (..., N_face, N_edge)
+        scale = nrm.norm(dim=-2).unsqueeze(-1) * E.norm(dim=-2).unsqueeze(-2)
+        i = torch.arange(N, device=E.device)
+        own = (i[None, :] == i[:, None]) | (i[None, :] == (i[:, None] + 1) % N)
+        tol = 1e3 * torch.finfo(E.dtype).eps
+        ok = torch.where(own, dots >= -tol * scale, dots > tol * scale)
+        if not bool(ok.all()) or not bool((sig != 0).all()):
+            raise ValueError(
+                "E must be (3, N_f) edges of a pointed convex cone, ordered around it, every "
+                "edge extreme (e.g. friction_cone_edges)"
+            )
+    return {"nrm": nrm, "fan": fan[..., :, 1:N], "Dabs": Dabs}
+
+
+_CONE_CACHE: dict = {}
+
+
+def _shared_cone_consts(E: Tensor, check: bool) -> dict[str, Tensor]:
+    """Constant matrices for one cone ``E (3, N)`` shared by the batch, cached per edge tensor
+    (keyed by identity and version counter; not cached when ``E`` needs gradients)."""
+    if E.requires_grad and torch.is_grad_enabled():
+        return _build_cone_consts(E, check)
+    key = (id(E), E._version, E.data_ptr(), tuple(E.shape), E.dtype, E.device)
+    hit = _CONE_CACHE.get(key)
+    if hit is not None and hit[0]() is E and (hit[2] or not check):
+        return hit[1]
+    K = _build_cone_consts(E.detach(), check)
+    if len(_CONE_CACHE) >= 16:
+        _CONE_CACHE.clear()
+    _CONE_CACHE[key] = (weakref.ref(E), K, check)
+    return K
+
+
+def _build_cone_consts(E: Tensor, check: bool) -> dict[str, Tensor]:
+    N = E.shape[-1]
+    geo = _cone_geometry(E, check)
+    En = E.roll(-1, -1)
+    z3 = E.new_zeros(N, 3)
+    z6 = E.new_zeros(N, 6)
+    C1 = torch.cat(
+        (
+            torch.cat((_quad_coeffs(E, E), z3), 1),  # p_i = e_i^T M e_i
+            torch.cat((_quad_coeffs(En, En), z3), 1),  # p_{i+1}
+            torch.cat((_quad_coeffs(E, En), z3), 1),  # q_i = e_i^T M e_{i+1}
+            torch.cat((z6, E.T), 1),  # s_i = e_i^T c
+            torch.cat((z6, En.T), 1),  # s_{i+1}
+        ),
+        0,
+    )  # (5N, 9) acting on X = [M6; c]
+    return {
+        "C1": C1,
+        "nrm": geo["nrm"],  # (3, N) inward face normals
+        "fan": geo["fan"],  # (3, N - 1) sig e_0 x e_i, i = 1..N-1
+        "Dabs": geo["Dabs"],  # (N - 2,)
+        "E": E,
+        "absE": E.abs(),
+        "desc": torch.arange(2 * N + 1, 0, -1, dtype=E.dtype, device=E.device)[:, None],
+        "rows035": torch.tensor([0, 3, 5], device=E.device),
+    }
+
+
+def _batched_cone_tables(Eb: Tensor) -> dict[str, Tensor]:
+    """Per-problem cone tables for edges ``Eb (3, N, b)`` (SoA), as in the shared case."""
+    N = Eb.shape[1]
+    g = _cone_geometry(Eb.permute(2, 0, 1), False)
+    return {
+        "nrm": g["nrm"].permute(1, 2, 0),  # (3, N, b)
+        "fan": g["fan"].permute(1, 2, 0),  # (3, N - 1, b)
+        "Dabs": g["Dabs"].T,  # (N - 2, b)
+        "desc": torch.arange(2 * N + 1, 0, -1, dtype=Eb.dtype, device=Eb.device)[:, None],
+        "rows035": torch.tensor([0, 3, 5], device=Eb.device),
+    }
+
+
+def _pick(table: Tensor, idx: Tensor) -> Tensor:
+    """``table[idx_j, j]`` for a per-problem table ``(N, b)``, or ``table[idx]`` for ``(N,)``."""
+    if table.ndim == 1:
+        return table.index_select(0, idx)
+    return table.gather(0, idx.unsqueeze(0))[0]
+
+
+def _dot_at(vecs: Tensor, idx: Tensor, v: Tensor) -> Tensor:
+    """``vecs[:, idx_j] . v[:, j]`` for ``vecs (3, N)`` or ``(3, N, b)`` and ``v (3, b)``."""
+    return _pick(vecs[0], idx) * v[0] + _pick(vecs[1], idx) * v[1] + _pick(vecs[2], idx) * v[2]
+
+
+def _ldl3(m00, m01, m02, m11, m12, m22, tiny: float):
+    """Closed-form ``M = L D L^T`` of a batch of SPD 3x3 matrices (backward stable, unlike the
+    adjugate, whose cofactor cancellations cost ~eps*cond(M)^2). Pivots are clamped to
+    ``tiny``; the second value is the smallest raw pivot (``> 0`` iff ``M`` is numerically PD)."""
+    d0 = m00.clamp_min(tiny)
+    l10 = m01 / d0
+    l20 = m02 / d0
+    d1r = m11 - l10 * m01
+    d1 = d1r.clamp_min(tiny)
+    t = m12 - l20 * m01
+    l21 = t / d1
+    d2r = m22 - l20 * m02 - l21 * t
+    d2 = d2r.clamp_min(tiny)
+    return (l10, l20, l21, d0, d1, d2), torch.minimum(torch.minimum(m00, d1r), d2r)
+
+
+def _ldl3_solve(F, v: Tensor) -> Tensor:
+    """``M^-1 v`` from :func:`_ldl3` factors, ``v (3, b)``."""
+    l10, l20, l21, d0, d1, d2 = F
+    v0, v1, v2 = v.unbind(0)
+    y1 = v1 - l10 * v0
+    y2 = v2 - l20 * v0 - l21 * y1
+    f2 = y2 / d2
+    f1 = y1 / d1 - l21 * f2
+    f0 = v0 / d0 - l10 * f1 - l20 * f2
+    return torch.stack((f0, f1, f2))
+
+
+def _cone_kernel(X: Tensor, K: dict, Eb: Tensor | None) -> tuple[Tensor, dict]:
+    """Select and solve the optimal candidate for a chunk of cone problems (SoA layout).
+
+    ``X (9, b)`` holds ``[m00 m01 m02 m11 m12 m22 c0 c1 c2]`` per problem (``M = G^T W G``,
+    ``c = G^T W w``). ``K`` holds the cone's tables: shared (``E (3, N)``) or, with
+    ``Eb (3, N, b)`` per-problem edges, per-problem ones. Returns ``alpha (N, b)`` and a
+    context for :func:`_cone_map` (the chosen candidate's linear map ``c -> alpha``).
+
+    Every candidate is evaluated for the whole chunk with float arithmetic only; the selection
+    (no autograd) ends in one index per problem, and ``alpha`` is scattered from the chosen
+    candidate's closed form, so gradients flow through that candidate only.
+    """
+    dt, dev = X.dtype, X.device
+    tiny = torch.finfo(dt).tiny
+    b = X.shape[1]
+    m00, m01, m02, m11, m12, m22 = X[:6].unbind(0)
+    F3, piv = _ldl3(m00, m01, m02, m11, m12, m22, tiny)
+    fstar = _ldl3_solve(F3, X[6:9])
+
+    if Eb is None:
+        N = K["E"].shape[1]
+        p, pn, q, s, sn = (K["C1"] @ X).split(N, 0)
+        NU = K["nrm"].T @ fstar  # (N, b) inward normals . f*
+        Fr = K["fan"].T @ fstar  # (N - 1, b)
+    else:
+        N = Eb.shape[1]
+        ME0 = m00 * Eb[0] + m01 * Eb[1] + m02 * Eb[2]
+        ME1 = m01 * Eb[0] + m11 * Eb[1] + m12 * Eb[2]
+        ME2 = m02 * Eb[0] + m12 * Eb[1] + m22 * Eb[2]
+        En = Eb.roll(-1, 1)
+        p = Eb[0] * ME0 + Eb[1] * ME1 + Eb[2] * ME2
+        q = En[0] * ME0 + En[1] * ME1 + En[2] * ME2
+        pn = p.roll(-1, 0)
+        s = (Eb * X[6:9, None]).sum(0)
+        sn = s.roll(-1, 0)
+        NU = (K["nrm"] * fstar[:, None]).sum(0)
+        Fr = (K["fan"] * fstar[:, None]).sum(0)
+
+    # faces (e_i, e_{i+1}): beta = H^-1 [s_i, s_{i+1}], H = [[p, q], [q, pn]], by LDL^T:
+    # l = q/p, d1 = pn - l q, y1 = s_{i+1} - l s_i; gain = s_i^2/p + y1^2/d1
+    ip = p.clamp_min(tiny).reciprocal_()
+    lf = q * ip
+    d1 = torch.addcmul(pn, lf, q, value=-1.0)
+    y1 = torch.addcmul(sn, lf, s, value=-1.0)
+    b2 = y1 / d1.clamp_min(tiny)
+    b1 = torch.addcmul(s, q, b2, value=-1.0) * ip
+    a_e = torch.relu(s) * ip  # edges: 1-D projection (0 = the apex when s_i <= 0)
+
+    with torch.no_grad():
+        # gains of the valid candidates, -1 for invalid ones: [interior, faces, edges]
+        gains = torch.empty(2 * N + 1, b, dtype=dt, device=dev)
+        ok = torch.minimum(b1, b2)
+        ok = _nonneg(torch.minimum(ok, d1 - 2.0 * tiny, out=ok))
+        gf = torch.mul(y1, b2).addcmul_(s, s * ip)
+        torch.addcmul(ok - 1.0, ok, gf, out=gains[1 : N + 1])
+        torch.mul(a_e, s, out=gains[N + 1 :])
+        # interior: f* inside the cone iff on the inner side of every face; then optimal
+        is_int = _nonneg(torch.minimum(NU.amin(0), piv - tiny))
+        torch.add(is_int - 1.0, is_int, alpha=torch.finfo(dt).max, out=gains[0])  # max or -1
+        # first index of the maximum: exact 0/1 mask of the maxima, then the lowest index
+        mx = gains.amax(0)
+        key = torch.addcmul(K["desc"], K["desc"], torch.sub(mx, gains).sign_(), value=-1.0)
+        idx = (2 * N + 1) - key.amax(0)  # 0 interior, 1..N faces, N+1..2N edges (float)
+        # (ties at gain 0 are harmless: every such candidate has alpha = 0)
+        is_edge = (idx - N).clamp_(0.0, 1.0)
+        is_face = 1.0 - is_int - is_edge
+        f_face = (idx - 1.0).clamp_(0.0, N - 1.0)
+        i_face = f_face.long()
+        i_face1 = (f_face + 1.0).sub_((f_face - (N - 2.0)).clamp_(0.0, 1.0) * N).long()
+        i_edge = (idx - 1.0 - N).clamp_(0.0, N - 1.0).long()
+        # triangle fan from e_0 for an interior f*: f* lies in the cone (e_0, e_k, e_{k+1}),
+        # k = 1 + #{i in 2..N-2 : f* on the e_{i+1} side of plane(e_0, e_i)}
+        k = (1.0 + _nonneg(Fr[1 : N - 2]).sum(0)).long()  # (b,), 1..N-2
+        is_edge = is_edge * torch.sign(torch.relu(_pick(s, i_edge)))
+
+    sc = is_int / _pick(K["Dabs"], k - 1)
+    ctx = {
+        "N": N,
+        "K": K,
+        "Eb": Eb,
+        "F3": F3,
+        "i_face": i_face,
+        "i_face1": i_face1,
+        "i_edge": i_edge,
+        "k": k,
+        "sc": sc,
+        "is_face": is_face,
+        "ip_f": _pick(ip, i_face) * is_face,
+        "l_f": _pick(lf, i_face),
+        "q_f": _pick(q, i_face),
+        "d1_f": _pick(d1, i_face).clamp_min(tiny),
+        "ip_e": _pick(ip, i_edge) * is_edge,
+    }
+    V = torch.stack(
+        (
+            _pick(b1, i_face) * is_face,
+            _pick(b2, i_face) * is_face,
+            _pick(a_e, i_edge) * is_edge,
+            _pick(NU, k) * sc,  # Cramer's rule in the triangle cone (e_0, e_k, e_{k+1})
+            -_pick(Fr, k) * sc,
+            _pick(Fr, k - 1) * sc,
+        )
+    )
+    return _cone_scatter(ctx, V), ctx
+
+
+def _cone_scatter(ctx: dict, V: Tensor) -> Tensor:
+    k = ctx["k"]
+    J = torch.stack((ctx["i_face"], ctx["i_face1"], ctx["i_edge"], torch.zeros_like(k), k, k + 1))
+    return torch.zeros(ctx["N"], V.shape[1], dtype=V.dtype, device=V.device).scatter_add(0, J, V)
+
+
+def _cone_map(ctx: dict, v: Tensor) -> Tensor:
+    """Apply the chosen candidate's linear map ``c -> alpha`` to ``v (3, b)`` (refinement):
+    per-problem scalar work on the chosen candidate only."""
+    K = ctx["K"]
+    E = K["E"] if ctx["Eb"] is None else ctx["Eb"]
+    s_i = _dot_at(E, ctx["i_face"], v)
+    s_j = _dot_at(E, ctx["i_face1"], v)
+    b2 = (s_j - ctx["l_f"] * s_i) / ctx["d1_f"]
+    b1 = (s_i - ctx["q_f"] * b2) * ctx["ip_f"]
+    b2 = b2 * ctx["is_face"]
+    a = _dot_at(E, ctx["i_edge"], v) * ctx["ip_e"]
+    fv = _ldl3_solve(ctx["F3"], v)
+    k, sc = ctx["k"], ctx["sc"]
+    V = torch.stack(
+        (
+            b1,
+            b2,
+            a,
+            _dot_at(K["nrm"], k, fv) * sc,
+            -_dot_at(K["fan"], k, fv) * sc,
+            _dot_at(K["fan"], k - 1, fv) * sc,
+        )
+    )
+    return _cone_scatter(ctx, V)
+
+
+def _cone_force(alpha: Tensor, K: dict, Eb: Tensor | None) -> Tensor:
+    return K["E"] @ alpha if Eb is None else (Eb * alpha.unsqueeze(0)).sum(1)
+
+
+def _cone_solve_refined(
+    X: Tensor, K, Eb, residual, gradc, wt: Tensor, wr: Tensor, certify: bool
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """Kernel + one step of iterative refinement on the true residual, the cost, and a KKT
+    certificate.
+
+    ``residual(f) -> (r (m, b), W r (m, b))`` and ``gradc(W r) -> G^T W r (3, b)`` are supplied
+    by the caller (:func:`_cone_chunk_soa`); ``wt, wr (m, b)`` are the weights and the
+    wrench. The refinement (semi-normal equations with one correction step) is a detached
+    correction of size ~eps*cond(M): it restores the accuracy lost by forming ``M = G^T W G``
+    without changing the gradients.
+
+    The certificate (``certify``) re-checks the KKT conditions from the residual:
+    ``d_j = e_j^T G^T W r`` must be ``<= tol_j`` for every edge and ``>= -tol_j`` on the
+    support, with ``tol_j = 64 eps (sum_a |e_ja| |W^1/2 G_a|) (|W^1/2 w| + |W^1/2 G f|)``, a
+    bound on the rounding error of ``d_j``. A violation means the closed-form selection was
+    misled by rounding in ``M`` (near-ties in very ill-conditioned problems); those problems are
+    flagged for the exact fallback.
+    """
+    alpha, ctx = _cone_kernel(X, K, Eb)
+    with torch.no_grad():
+        _, Wr = residual(_cone_force(alpha, K, Eb))
+        dalpha = _cone_map(ctx, gradc(Wr))
+    alpha = (alpha + dalpha).clamp_min(0.0)
+    f = _cone_force(alpha, K, Eb)
+    r, Wr = residual(f)
+    cost = (Wr * r).sum(0)
+    bad = None
+    if certify:
+        with torch.no_grad():
+            g = gradc(Wr)
+            colnorm = X.index_select(0, K["rows035"]).clamp_min_(0.0).sqrt_()  # |W^1/2 G_a|
+            if Eb is None:
+                d = K["E"].T @ g
+                en = K["absE"].T @ colnorm
+            else:
+                d = (Eb * g[:, None]).sum(0)
+                en = (Eb.abs() * colnorm[:, None]).sum(0)
+            # |W^1/2 w| + |W^1/2 G f| <= 2 |W^1/2 w| + |W^1/2 r|
+            scale = 2.0 * (wt * wr * wr).sum(0).sqrt() + cost.clamp_min(0.0).sqrt()
+            tol = en * (scale * (64.0 * torch.finfo(X.dtype).eps))
+            worst = torch.maximum(d, torch.sign(alpha) * d.abs()).sub_(tol).amax(0)
+            bad = (worst > 0) | ~torch.isfinite(cost)
+    return alpha, f, cost, bad
+
+
+def _cone_chunk_soa(
+    g: Tensor, wr: Tensor, wt: Tensor, K: dict, Eb: Tensor | None, certify: bool
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """One chunk in SoA layout: ``g (m, 3, b)`` the wrench bases, ``wr, wt (m, b)`` wrenches
+    and weights. Forms ``X = [M6; c]`` and runs :func:`_cone_solve_refined`."""
+    wg = g * wt.unsqueeze(1)
+    X = torch.cat(
+        (
+            (wg[:, 0:1] * g).sum(0),
+            (wg[:, 1:2] * g[:, 1:]).sum(0),
+            (wg[:, 2] * g[:, 2]).sum(0, keepdim=True),
+            (wg * wr.unsqueeze(1)).sum(0),
+        ),
+        0,
+    )
+
+    def residual(f: Tensor) -> tuple[Tensor, Tensor]:
+        r = wr - (g * f.unsqueeze(0)).sum(1)
+        return r, wt * r
+
+    def gradc(Wr: Tensor) -> Tensor:
+        return (g * Wr.unsqueeze(1)).sum(0)
+
+    return _cone_solve_refined(X, K, Eb, residual, gradc, wt, wr, certify)
+
+
+def _prep_edges(E: Tensor, ref: Tensor, ref_name: str) -> Tensor:
+    E = _as_tensor(E, "E")
+    _same_kind(ref, ref_name, E=E)
+    if E.ndim < 2 or E.shape[-2] != 3 or E.shape[-1] < 1:
+        raise ValueError(f"E must be (3, N_f) or (..., 3, N_f), got {tuple(E.shape)}")
+    return E
+
+
+def cone_nnls(
+    G: Tensor,
+    E: Tensor,
+    w: Tensor,
+    weight: Tensor,
+    *,
+    weight_kind: str = "auto",
+    check: bool = True,
+    certify: bool = True,
+) -> ConeNNLSResult:
+    """Friction-cone NNLS ``min_{alpha >= 0} (w - G E alpha)^T W (w - G E alpha)``, exact.
+
+    Args:
+        G: ``(..., 6, 3)`` wrench basis of the contact (any ``(..., m, 3)`` of full column rank
+            works; see :func:`contact_wrench_basis`).
+        E: ``(3, N_f)`` or ``(..., 3, N_f)`` cone edges in the contact frame, ordered around a
+            pointed convex cone with every edge extreme (:func:`friction_cone_edges`). A shared
+            ``(3, N_f)`` cone is the fast path (its tables are cached per tensor).
+        w: ``(..., 6)`` measured wrench.
+        weight: ``(..., 6)`` the positive diagonal of ``W``, or ``(..., 6, 6)`` a full SPD ``W``
+            (whitened by its Cholesky factor, then solved as the diagonal case).
+        weight_kind: ``"auto"`` (last two dims ``(6, 6)`` mean a full matrix), ``"diagonal"``
+            or ``"full"``.
+        check: validate shapes and values (NaN/inf, positive / SPD weight, cone ordering).
+        certify: re-check the KKT conditions of every solution from its residual and re-solve
+            the (rare) failures with :func:`nnls`; ``False`` skips both (~15% faster).
+
+    Returns:
+        :class:`ConeNNLSResult` ``(alpha (..., N_f), force (..., 3), cost (...,))``.
+
+    Method: with ``M = G^T W G`` and ``c = G^T W w`` the fit is the ``M``-metric projection of
+    ``f* = M^{-1} c`` onto the cone. The candidates are ``f*`` itself (valid iff it is on the
+    inner side of every face, and then optimal), the projection onto each face
+    ``(e_i, e_{i+1})`` (valid iff both coefficients are >= 0), onto each edge, and the apex,
+    all in closed form (3x3 and 2x2 ``LDL^T``, 1-D); otherwise the valid candidate of largest
+    gain ``w^T W w - cost`` wins (ties: faces before edges, lower index first), which by
+    convexity is the global minimiser. One step of iterative refinement on the true residual
+    then restores the accuracy lost by forming ``M`` (normal equations), and the cost is
+    evaluated from the residual ``w - G E alpha``, so it stays accurate when it is tiny. With
+    ``certify``, ``d = E^T G^T W r`` is compared with a rounding-error bound (``d_j <= tol_j``
+    for all edges, ``|d_j| <= tol_j`` on the support); violations -- near-ties misjudged in
+    very ill-conditioned ``M`` -- go to the exact :func:`nnls`.
+
+    Non-uniqueness: for ``N_f >= 4`` an interior ``f*`` has many ``alpha``. The one returned is
+    the triangle-fan decomposition from edge 0: ``f*`` lies in a triangle cone
+    ``(e_0, e_k, e_{k+1})``, ``k = 1..N_f-2`` (the largest such ``k`` on shared boundaries), and
+    ``alpha`` is supported on those three edges (Cramer's rule). Deterministic; continuous
+    within each triangle.
+
+    Differentiable: gradients flow through the chosen candidate's closed form, which by the
+    envelope theorem gives the exact gradient of ``cost`` w.r.t. ``G``, ``w``, ``weight`` and
+    ``E`` (and of ``alpha`` / ``force`` where the active set is locally constant). ``G`` must
+    have full column rank (``M`` positive definite); a numerically singular ``M`` drops the
+    interior candidate (the result stays feasible). ``N_f < 3`` falls back to :func:`nnls`.
+    """
+    G = _as_tensor(G, "G")
+    w = _as_tensor(w, "w")
+    weight = _as_tensor(weight, "weight")
+    _same_kind(G, "G", w=w, weight=weight)
+    if G.ndim < 2 or G.shape[-1] != 3:
+        raise ValueError(f"G must be (..., 6, 3), got {tuple(G.shape)}")
+    m = G.shape[-2]
+    E = _prep_edges(E, G, "G")
+    if w.ndim < 1 or w.shape[-1] != m:
+        raise ValueError(f"w must be (..., {m}) to match G (..., {m}, 3), got {tuple(w.shape)}")
+    full = _weight_is_full(weight, m, weight_kind)
+    _check_weight(weight, m, full, check)
+    N = E.shape[-1]
+    e_batch = E.shape[:-2]
+    try:
+        batch = torch.broadcast_shapes(
+            G.shape[:-2], w.shape[:-1], weight.shape[: weight.ndim - (2 if full else 1)], e_batch
+        )
+    except RuntimeError as exc:
+        raise ValueError(f"batch dimensions of G, E, w, weight do not broadcast: {exc}") from None
+    if check:
+        _check_finite("G", G)
+        _check_finite("E", E)
+        _check_finite("w", w)
+    if full:
+        Lt = _whiten_full(weight)
+        G = Lt @ G
+        w = (Lt @ w.unsqueeze(-1)).squeeze(-1)
+        weight = torch.ones_like(w)
+    if N < 3:
+        B_ = G @ E
+        alpha, cost = nnls(B_, w, weight, weight_kind="diagonal", check=False)
+        force = (E @ alpha.unsqueeze(-1)).squeeze(-1)
+        return ConeNNLSResult(alpha.expand(*batch, N), force.expand(*batch, 3), cost.expand(batch))
+
+    B = math.prod(batch)
+    Gf = G.expand(*batch, m, 3).reshape(B, m * 3)
+    wf = w.expand(*batch, m).reshape(B, m)
+    Wf = weight.expand(*batch, m).reshape(B, m)
+    shared = len(e_batch) == 0
+    K = _shared_cone_consts(E, check) if shared else None
+    if not shared:
+        if check:
+            _cone_geometry(E, True)
+        Ef = E.expand(*batch, 3, N).reshape(B, 3 * N)
+
+    def chunk(s: int, e: int):
+        g = Gf[s:e].T.contiguous().view(m, 3, e - s)
+        Eb = None if shared else Ef[s:e].T.contiguous().view(3, N, e - s)
+        Kc = K if shared else _batched_cone_tables(Eb)
+        return _cone_chunk_soa(g, wf[s:e].T.contiguous(), Wf[s:e].T.contiguous(), Kc, Eb, certify)
+
+    def fallback(idx: Tensor):
+        Eb = E if shared else Ef[idx].view(-1, 3, N)
+        return _nnls_fallback(Gf[idx].view(-1, m, 3), Eb, wf[idx], Wf[idx])
+
+    return _run_chunks(chunk, B, batch, N, G, _needs_grad(G, E, w, weight), fallback)
+
+
+def _run_chunks(chunk, B: int, batch, N: int, ref: Tensor, grad: bool, fallback) -> ConeNNLSResult:
+    """Run ``chunk(s, e) -> (alpha (N, b), f (3, b), cost (b,), bad (b,) | None)`` over the
+    flattened batch, then re-solve the flagged problems with ``fallback(idx)``."""
+    dt, dev = ref.dtype, ref.device
+    if B == 0:
+        return ConeNNLSResult(
+            torch.zeros(*batch, N, dtype=dt, device=dev),
+            torch.zeros(*batch, 3, dtype=dt, device=dev),
+            torch.zeros(batch, dtype=dt, device=dev),
+        )
+    bads = []
+    step = _cone_chunk(dt)
+    if grad:
+        parts = [chunk(s, min(B, s + step)) for s in range(0, B, step)]
+        alpha = torch.cat([p[0] for p in parts], 1).T
+        force = torch.cat([p[1] for p in parts], 1).T
+        cost = torch.cat([p[2] for p in parts], 0)
+        bads = [p[3] for p in parts if p[3] is not None]
+    else:
+        alpha = torch.empty(B, N, dtype=dt, device=dev)
+        force = torch.empty(B, 3, dtype=dt, device=dev)
+        cost = torch.empty(B, dtype=dt, device=dev)
+        with torch.no_grad():
+            for s in range(0, B, step):
+                e = min(B, s + step)
+                a, f, c, bad = chunk(s, e)
+                alpha[s:e] = a.T
+                force[s:e] = f.T
+                cost[s:e] = c
+                if bad is not None:
+                    bads.append(bad)
+    if bads:
+        idx = torch.cat(bads).nonzero()[:, 0]
+        if idx.numel():
+            a_fb, f_fb, c_fb = fallback(idx)
+            if grad:
+                alpha = alpha.index_put((idx,), a_fb)
+                force = force.index_put((idx,), f_fb)
+                cost = cost.index_put((idx,), c_fb)
+            else:
+                alpha[idx] = a_fb
+                force[idx] = f_fb
+                cost[idx] = c_fb
+    return ConeNNLSResult(alpha.reshape(*batch, N), force.reshape(*batch, 3), cost.reshape(batch))
+
+
+def _nnls_fallback(Gb: Tensor, Eb: Tensor, wb: Tensor, Wb: Tensor):
+    """Exact general NNLS (in float64) for the few problems whose certificate failed."""
+    dt = Gb.dtype
+    G64, E64 = Gb.to(torch.float64), Eb.to(torch.float64)
+    alpha, cost = nnls(
+        G64 @ E64, wb.to(torch.float64), Wb.to(torch.float64), weight_kind="diagonal", check=False
+    )
+    force = (E64 @ alpha.unsqueeze(-1)).squeeze(-1)
+    return alpha.to(dt), force.to(dt), cost.to(dt)
+
+
+def cone_nnls_from_frame(
+    R: Tensor,
+    p: Tensor,
+    E: Tensor,
+    w: Tensor,
+    weight: Tensor,
+    *,
+    weight_kind: str = "auto",
+    check: bool = True,
+    certify: bool = True,
+) -> ConeNNLSResult:
+    """:func:`cone_nnls` for ``G = [R; [p]x R]`` given by the contact frame.
+
+    Args:
+        R: ``(..., 3, 3)`` rotation taking contact-frame vectors into the measurement frame.
+        p: ``(..., 3)`` contact point in the measurement frame.
+        E, w, weight, weight_kind, check, certify: as in :func:`cone_nnls`.
+
+    Same result as ``cone_nnls(contact_wrench_basis(R, p), E, w, weight)``, without building
+    the batch-first ``(..., 6, 3)`` tensor: for a diagonal weight and a shared cone, each
+    chunk's ``G`` is assembled directly in the kernel's structure-of-arrays layout from ``R``
+    and ``p`` (12 numbers per problem read instead of 18). (Forming ``M = R^T (diag(d_f) +
+    [p]x^T diag(d_t) [p]x) R`` in closed form instead was measured slower in eager PyTorch,
+    because the residual and the certificate need ``G`` anyway.) A full ``W`` or per-problem
+    edges go through :func:`contact_wrench_basis` and :func:`cone_nnls`.
+    """
+    R = _as_tensor(R, "R")
+    p = _as_tensor(p, "p")
+    w = _as_tensor(w, "w")
+    weight = _as_tensor(weight, "weight")
+    _same_kind(R, "R", p=p, w=w, weight=weight)
+    if R.ndim < 2 or tuple(R.shape[-2:]) != (3, 3):
+        raise ValueError(f"R must be (..., 3, 3), got {tuple(R.shape)}")
+    if p.ndim < 1 or p.shape[-1] != 3:
+        raise ValueError(f"p must be (..., 3), got {tuple(p.shape)}")
+    if w.ndim < 1 or w.shape[-1] != 6:
+        raise ValueError(f"w must be (..., 6), got {tuple(w.shape)}")
+    full = _weight_is_full(weight, 6, weight_kind)
+    E = _prep_edges(E, R, "R")
+    if full or E.ndim > 2 or E.shape[-1] < 3:
+        return cone_nnls(
+            contact_wrench_basis(R, p),
+            E,
+            w,
+            weight,
+            weight_kind=weight_kind,
+            check=check,
+            certify=certify,
+        )
+    _check_weight(weight, 6, False, check)
+    try:
+        batch = torch.broadcast_shapes(R.shape[:-2], p.shape[:-1], w.shape[:-1], weight.shape[:-1])
+    except RuntimeError as exc:
+        raise ValueError(f"batch dimensions of R, p, w, weight do not broadcast: {exc}") from None
+    if check:
+        _check_finite("R", R)
+        _check_finite("p", p)
+        _check_finite("E", E)
+        _check_finite("w", w)
+    N = E.shape[-1]
+    B = math.prod(batch)
+    Rf = R.expand(*batch, 3, 3).reshape(B, 9)
+    pf = p.expand(*batch, 3).reshape(B, 3)
+    wf = w.expand(*batch, 6).reshape(B, 6)
+    Wf = weight.expand(*batch, 6).reshape(B, 6)
+    K = _shared_cone_consts(E, check)
+
+    def chunk(s: int, e: int):
+        Rt = Rf[s:e].T.contiguous().view(3, 3, e - s)  # Rt[i, j] = R_ij
+        px, py, pz = pf[s:e].T.contiguous()
+        # G = [R; [p]x R] in SoA, (6, 3, b): torque rows p x (column of R)
+        g = torch.cat(
+            (
+                Rt,
+                (py * Rt[2] - pz * Rt[1]).unsqueeze(0),
+                (pz * Rt[0] - px * Rt[2]).unsqueeze(0),
+                (px * Rt[1] - py * Rt[0]).unsqueeze(0),
+            ),
+            0,
+        )
+        return _cone_chunk_soa(g, wf[s:e].T.contiguous(), Wf[s:e].T.contiguous(), K, None, certify)
+
+    def fallback(idx: Tensor):
+        G = contact_wrench_basis(Rf[idx].view(-1, 3, 3), pf[idx])
+        return _nnls_fallback(G, E, wf[idx], Wf[idx])
+
+    return _run_chunks(chunk, B, batch, N, R, _needs_grad(R, p, E, w, weight), fallback)
