@@ -72,7 +72,15 @@ class ScopeConfig:
         penetration_points: poker surface points used for N_PP (None: all of them).
         use_contact_region: contact particles only on each object's contact region (the
             poker's tip; the whole tool).
+        cpf_init: CPFGrasp's particle initialisation, "uniform" (the paper) or "scored" (see
+            :class:`~scope_torch.cpf.CPFConfig`).
+        num_threads: torch intra-op threads on the CPU during a run, restored afterwards
+            (default 1: SCOPE's tensors are small, and on a 2-core machine under load torch's
+            intra-op threading made a trial ~10x slower, measured); None keeps torch's setting.
         refine: optional refinement config (see scope_torch.refine), None for the paper's method.
+        eta_prior: weight of an optional log-prior term of the pose prior (``Scope(config,
+            prior)``) in the pair score, ``S_OPP -= eta_prior (log p(H_p) + log p(H_t))``
+            (log-probabilities floored at -1e4); 0 (the default) leaves the score untouched.
     """
 
     n_clp: int = 20
@@ -102,9 +110,26 @@ class ScopeConfig:
     min_acceptance: float = 0.005
     penetration_points: int | None = None
     use_contact_region: bool = True
+    cpf_init: str = "uniform"
     refine: Any = None
+    num_threads: int | None = 1
+    eta_prior: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.refine is not None:
+            from .refine import RefineConfig
+
+            if not isinstance(self.refine, RefineConfig):
+                raise TypeError(
+                    "ScopeConfig.refine must be None or a scope_torch.refine.RefineConfig, got "
+                    f"{type(self.refine).__name__}"
+                )
+        if self.num_threads is not None and (
+            not isinstance(self.num_threads, int) or self.num_threads < 1
+        ):
+            raise ValueError(
+                f"ScopeConfig.num_threads must be None or >= 1, got {self.num_threads!r}"
+            )
         for name in ("n_clp", "n_opp", "n_cs", "n_os", "n_f", "init_oversample"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -129,6 +154,7 @@ class ScopeConfig:
             spread=self.spread,
             qp_scale=self.qp_scale,
             use_contact_region=self.use_contact_region,
+            init=self.cpf_init,
         )
 
 
@@ -266,7 +292,15 @@ class Scope:
             raise TypeError(f"event must be a ContactEvent, got {type(event).__name__}")
         if generator is None:
             generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
-        return self._run(event, generator, init)
+        n_threads = self.config.num_threads
+        if n_threads is None or event.poker.wrench.device.type != "cpu":
+            return self._run(event, generator, init)
+        before = torch.get_num_threads()
+        torch.set_num_threads(n_threads)
+        try:
+            return self._run(event, generator, init)
+        finally:
+            torch.set_num_threads(before)
 
     def run_batch(
         self,
@@ -440,6 +474,15 @@ class Scope:
                 ev_p = _log_evidence(bel["poker"], c)  # (*B, n)
                 ev_t = _log_evidence(bel["tool"], c)
                 S = S - c.eta_q * (ev_p[..., :, None] + ev_t[..., None, :])
+            if self.prior is not None and c.eta_prior:
+                lp = {
+                    k: self.prior.log_prob(xzt[k], {"event": event, "object": k})
+                    .detach()
+                    .to(S)
+                    .clamp(min=-1e4)
+                    for k in OBJECTS
+                }
+                S = S - c.eta_prior * (lp["poker"][..., :, None] + lp["tool"][..., None, :])
             ip, jt, keptS = best_pairs(S, n)
             log_w = normalize_log_weights(c.spread * keptS)
             kept = {"poker": ip, "tool": jt}
@@ -452,15 +495,34 @@ class Scope:
             for name in LOSS_NAMES:
                 if L.get(name) is not None:
                     hist[name] = torch.gather(L[name].reshape(*B, n * n), -1, ip * n + jt)
+            refined = None
+            if c.refine is not None and (c.refine.when == "every" or _it == c.n_os - 1):
+                from .refine import refine_kept
+
+                rx, rbel, log_w, rres = refine_kept(
+                    event,
+                    {k: hist[f"xzt_{k}"] for k in OBJECTS},
+                    {k: _gather_belief(bel[k], kept[k]) for k in OBJECTS},
+                    log_w,
+                    c,
+                    pen_pts,
+                )
+                for k in OBJECTS:
+                    hist[f"xzt_{k}"] = rx[k]
+                hist["weights"] = log_w.exp()
+                hist["refine_before"] = rres.score_before  # (*B, top_k)
+                hist["refine_after"] = rres.score_after
+                hist["refine_improved"] = rres.improved
+                refined = rbel
             history.append(hist)
             draw = low_variance_resample(log_w, generator=gen)  # (*B, n) into kept pairs
             new = {
                 k: torch.gather(hist[f"xzt_{k}"], -2, draw[..., None].expand(*B, n, 3))
                 for k in OBJECTS
             }
-            last = (kept, log_w, bel, T)
+            last = (kept, log_w, bel, T, refined)
             xzt = new
-        kept, log_w, bel, T = last
+        kept, log_w, bel, T, refined = last
         poses, contacts = {}, {}
         for k in OBJECTS:
             idx = kept[k]
@@ -470,6 +532,9 @@ class Scope:
                 log_weights=log_w,
             )
             contacts[k] = _gather_belief(bel[k], idx)
+            if refined is not None:  # the refined pairs' poses and re-fitted contact beliefs
+                poses[k].T_ee_obj = geo.se2_to_matrix(poses[k].xzt) @ nominal[k]
+                contacts[k] = refined[k]
         rg = {
             k: float(getattr(getattr(event, k).object, "radius_of_gyration", float("nan")))
             for k in OBJECTS
