@@ -291,7 +291,8 @@ class Scope:
         if not isinstance(event, ContactEvent):
             raise TypeError(f"event must be a ContactEvent, got {type(event).__name__}")
         if generator is None:
-            generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
+            device = event.poker.wrench.device
+            generator = torch.Generator(device=device).manual_seed(0 if seed is None else int(seed))
         n_threads = self.config.num_threads
         if n_threads is None or event.poker.wrench.device.type != "cpu":
             return self._run(event, generator, init)
@@ -344,8 +345,9 @@ class Scope:
         if self.prior is not None:
             return self.prior.sample(c.n_opp, {"event": event, "object": k}, gen).to(dtype)
         n_cand = c.n_opp * c.init_oversample
-        half = torch.tensor(c.init_box[k], dtype=dtype)
-        cand = (2 * torch.rand(*B, n_cand, 3, dtype=dtype, generator=gen) - 1) * half
+        dev = m.wrench.device
+        half = torch.tensor(c.init_box[k], dtype=dtype, device=dev)
+        cand = (2 * torch.rand(*B, n_cand, 3, dtype=dtype, device=dev, generator=gen) - 1) * half
         valid = self._valid(k, m, cand)
         return self._pick_valid(cand, valid, c.n_opp, gen, k)
 
@@ -369,7 +371,9 @@ class Scope:
                 "of the surface); check the gripper width, the nominal grasp and init_box"
             )
         # valid candidates first, in random order; fill any shortfall with random valid repeats
-        key = valid.to(cand.dtype) + 0.5 * torch.rand(valid.shape, dtype=cand.dtype, generator=gen)
+        key = valid.to(cand.dtype) + 0.5 * torch.rand(
+            valid.shape, dtype=cand.dtype, device=cand.device, generator=gen
+        )
         top = key.topk(n, dim=-1).indices
         ok = torch.gather(valid, -1, top)
         fill = torch.multinomial(
@@ -379,8 +383,9 @@ class Scope:
         return torch.gather(cand, -2, pick[..., None].expand(*pick.shape, 3))
 
     def _pose_noise(self, xzt: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-        half = torch.tensor(self.config.pose_noise, dtype=xzt.dtype)
-        return xzt + (2 * torch.rand(xzt.shape, dtype=xzt.dtype, generator=gen) - 1) * half
+        half = torch.tensor(self.config.pose_noise, dtype=xzt.dtype, device=xzt.device)
+        noise = torch.rand(xzt.shape, dtype=xzt.dtype, device=xzt.device, generator=gen)
+        return xzt + (2 * noise - 1) * half
 
     def _penetration_points(self, obj: Any, dtype: torch.dtype) -> torch.Tensor:
         pts = torch.as_tensor(obj.surface_points).to(dtype)
