@@ -1,4 +1,8 @@
-"""The ``scope-torch`` command: info, demo, eval, bench."""
+"""The ``scope-torch`` command: info, demo, eval, train-prior, bench.
+
+The evaluations live in :mod:`scope_torch.evaluate`, the benchmark in :mod:`scope_torch.bench`;
+both register their sub-commands here.
+"""
 
 from __future__ import annotations
 
@@ -99,9 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--tool", default="wrench")
     s.add_argument("--poker", default="poker")
     s.set_defaults(func=_cmd_demo)
-    from . import evaluate
+    from . import bench, evaluate
 
     evaluate.add_commands(sub)
+    bench.add_commands(sub)
     return p
 
 
@@ -112,6 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, TypeError) as e:
         print(f"scope-torch {args.cmd}: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"scope-torch {args.cmd}: interrupted", file=sys.stderr)
+        return 130
 
 
 def _json_default(o: Any) -> Any:  # used by evaluate

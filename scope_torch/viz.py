@@ -9,7 +9,19 @@ import torch
 
 from . import geometry as geo
 
-__all__ = ["particle_errors", "plot_convergence", "plot_posterior"]
+__all__ = [
+    "particle_errors",
+    "plot_convergence",
+    "plot_posterior",
+    "plot_cpfgrasp",
+    "plot_results",
+    "plot_pose_samples",
+    "plot_rows",
+    "plot_saturation",
+    "plot_scaling",
+    "true_xzt",
+    "xzt_errors",
+]
 
 
 def _plt():
@@ -167,5 +179,507 @@ def plot_cpfgrasp(belief: Any, obj: Any, truth: Any, path: str | Path, trial: in
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# the paper's results figures (batched results), table summaries, benchmark scaling
+# ---------------------------------------------------------------------------------------------
+_COLORS = {"poker": "tab:blue", "tool": "tab:orange"}
+_LABELS = {"poker": "poker", "tool": "tool (wrench)"}
+
+
+def _take(t: torch.Tensor, trial: int | None, batch_dims: int) -> torch.Tensor:
+    """Select one trial of a batched tensor (``batch_dims`` = its dims without the batch)."""
+    return t if trial is None or t.dim() == batch_dims else t[trial]
+
+
+def true_xzt(result: Any, truth: Any, k: str) -> torch.Tensor:
+    """``(..., 3)`` the true in-hand pose of object ``k`` in the particles' parametrisation."""
+    nom = result.nominal[k].to(torch.float64)
+    T = truth.T_ee_obj[k].to(torch.float64)
+    return geo.matrix_to_se2(T @ torch.linalg.inv(nom))
+
+
+def xzt_errors(xzt: torch.Tensor, xzt_true: torch.Tensor) -> torch.Tensor:
+    """Signed errors ``(..., N, 3)`` of particles against the truth ``(..., 3)``: x and z in cm,
+    theta in degrees (wrapped)."""
+    d = xzt.to(torch.float64) - xzt_true.to(torch.float64)[..., None, :]
+    return torch.stack(
+        (100 * d[..., 0], 100 * d[..., 1], torch.rad2deg(geo.wrap_angle(d[..., 2]))), -1
+    )
+
+
+def _weighted_stats(e: torch.Tensor, w: torch.Tensor) -> tuple[float, float]:
+    w = w / w.sum()
+    m = (w * e).sum()
+    s = (w * (e - m) ** 2).sum().sqrt()
+    return float(m), float(s)
+
+
+def _iterations(result: Any, init: dict[str, torch.Tensor] | None, k: str, trial: int | None):
+    """(label, xzt (N, 3), weights (N,)) per iteration, the initial particles first if known."""
+    out = []
+    if init is not None and k in init:
+        x0 = _take(init[k], trial, 2)
+        out.append((0, x0, torch.full(x0.shape[:-1], 1.0 / x0.shape[-2], dtype=x0.dtype)))
+    for i, h in enumerate(result.history, start=1):
+        out.append((i, _take(h[f"xzt_{k}"], trial, 2), _take(h["weights"], trial, 1)))
+    return out
+
+
+def plot_results(
+    result: Any,
+    truth: Any,
+    path: str | Path,
+    trial: int = 0,
+    init: dict[str, torch.Tensor] | None = None,
+) -> Path:
+    """The paper's results figure for a batched SCOPE run over several trials.
+
+    Top: weighted mean translation and rotation error per iteration with +-2 sigma shaded, for
+    both objects, of trial ``trial``. Bottom: the signed error in ``[x, z, theta]_E`` of every
+    pose particle per iteration (dots; line: weighted mean; band: +-2 sigma) with the initial
+    distribution (the spread of the initial particles) shaded in grey. Right: L_C against the
+    translation error of each kept pose pair after SCOPE, over all trials.
+
+    ``init``: ``{"poker": (B, N_opp, 3), "tool": ...}`` the initial particles (iteration 0);
+    without it the plots start at iteration 1.
+    """
+    plt = _plt()
+    from matplotlib.gridspec import GridSpec, GridSpecFromSubplotSpec
+
+    batched = result.history[0]["weights"].dim() == 2
+    tr = trial if batched else None
+    fig = plt.figure(figsize=(17, 10.5))
+    outer = GridSpec(1, 2, width_ratios=[3.2, 1.1], figure=fig, wspace=0.22)
+    left = GridSpecFromSubplotSpec(3, 6, subplot_spec=outer[0], hspace=0.5, wspace=0.9)
+    right = GridSpecFromSubplotSpec(2, 1, subplot_spec=outer[1], hspace=0.35)
+    truth_t = truth if tr is None else truth[tr]
+    xzt_true = {k: true_xzt(result, truth_t, k) for k in ("poker", "tool")}
+
+    # top: convergence of the errors with +-2 sigma
+    for col, (unit, ylabel) in enumerate(
+        (("trans", "translation error (cm)"), ("rot", "rotation error (deg)"))
+    ):
+        ax = fig.add_subplot(left[0, 3 * col : 3 * col + 3])
+        for k in ("poker", "tool"):
+            its, means, stds = [], [], []
+            for i, x, w in _iterations(result, init, k, tr):
+                t_err, r_err = particle_errors(x, result.nominal[k], truth_t.T_ee_obj[k])
+                m, s = _weighted_stats(t_err if unit == "trans" else r_err, w)
+                its.append(i)
+                means.append(m)
+                stds.append(s)
+            mt, st = torch.tensor(means), torch.tensor(stds)
+            ax.plot(its, means, color=_COLORS[k], marker="o", ms=3, label=_LABELS[k])
+            lo = (mt - 2 * st).clamp(min=0)
+            ax.fill_between(its, lo.tolist(), (mt + 2 * st).tolist(), color=_COLORS[k], alpha=0.2)
+        ax.set_xlabel("SCOPE iteration (0: initial particles)" if init else "SCOPE iteration")
+        ax.set_ylabel(ylabel)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=9)
+        ax.set_title(f"weighted mean error, +-2 sigma shaded (trial {trial})", fontsize=10)
+
+    # bottom: per-component signed errors with the initial distribution in grey
+    names = ("x_E error (cm)", "z_E error (cm)", "theta error (deg)")
+    for row, k in enumerate(("poker", "tool"), start=1):
+        iters = _iterations(result, init, k, tr)
+        errs = [(i, xzt_errors(x, xzt_true[k]), w) for i, x, w in iters]
+        for c in range(3):
+            ax = fig.add_subplot(left[row, 2 * c : 2 * c + 2])
+            e0 = errs[0][1][..., c]
+            its = [i for i, _, _ in errs]
+            ax.axhspan(
+                float(e0.min()),
+                float(e0.max()),
+                color="0.85",
+                zorder=0,
+                label="initial distribution",
+            )
+            for i, e, _ in errs:
+                ax.scatter(
+                    [i] * e.shape[-2],
+                    e[..., c].tolist(),
+                    s=5,
+                    color=_COLORS[k],
+                    alpha=0.35,
+                    zorder=2,
+                )
+            stats = [_weighted_stats(e[..., c], w) for _, e, w in errs]
+            m = torch.tensor([s[0] for s in stats])
+            s = torch.tensor([s[1] for s in stats])
+            ax.plot(its, m.tolist(), color=_COLORS[k], lw=1.8, zorder=3, label="weighted mean")
+            ax.fill_between(
+                its,
+                (m - 2 * s).tolist(),
+                (m + 2 * s).tolist(),
+                color=_COLORS[k],
+                alpha=0.2,
+                zorder=1,
+            )
+            ax.axhline(0.0, color="k", lw=0.8, zorder=1)
+            ax.set_title(f"{_LABELS[k]}: {names[c]}", fontsize=10)
+            ax.set_xlabel("iteration")
+            ax.grid(alpha=0.3)
+            if c == 0:
+                ax.legend(fontsize=7, loc="upper right")
+
+    # right: L_C vs translation error after SCOPE, all trials
+    last = result.history[-1]
+    for row, k in enumerate(("poker", "tool")):
+        ax = fig.add_subplot(right[row])
+        if "contact" not in last:
+            ax.text(
+                0.5,
+                0.5,
+                "L_C not in this run's losses",
+                ha="center",
+                va="center",
+                transform=ax.transAxes,
+            )
+            ax.set_axis_off()
+            continue
+        lc = last["contact"].to(torch.float64) * 1000  # mm
+        t_err, _ = particle_errors(last[f"xzt_{k}"], result.nominal[k], truth.T_ee_obj[k])
+        lc2, te2 = (lc, t_err) if batched else (lc[None], t_err[None])
+        cmap = plt.get_cmap("tab10")
+        for b in range(lc2.shape[0]):
+            ax.scatter(
+                te2[b].tolist(),
+                lc2[b].tolist(),
+                s=14,
+                color=cmap(b % 10),
+                alpha=0.7,
+                label=f"trial {b}" if lc2.shape[0] <= 10 else None,
+            )
+        ax.set_xlabel(f"{_LABELS[k]} translation error (cm)")
+        ax.set_ylabel("L_C of the kept pair (mm)")
+        ax.set_title(
+            f"L_C vs {k} translation error after SCOPE\n"
+            f"({lc2.shape[0]} trials x {lc2.shape[1]} kept pairs)",
+            fontsize=10,
+        )
+        ax.grid(alpha=0.3)
+        if row == 0 and lc2.shape[0] <= 10:
+            ax.legend(fontsize=7, ncol=2)
+    fig.suptitle(
+        "SCOPE on the simulated rig: convergence, [x, z, theta]_E errors, L_C vs error", fontsize=13
+    )
+    path = Path(path)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def _silhouette_lines(obj: Any, nominal: torch.Tensor, cell: float = 0.0005) -> list[Any]:
+    """Outline(s) of the object's projection onto the hand plane (x-z of E) at the nominal grasp,
+    as a list of ``(M, 2)`` arrays of (x, z) in metres: the zero level of
+    ``min_y sdf`` on a grid (y sampled across the object's extent)."""
+    import contourpy
+    import numpy as np
+
+    T = nominal.to(torch.float64)
+    pts_e = geo.transform_points(T, obj.surface_points.to(torch.float64).cpu())
+    lo, hi = pts_e.amin(0) - 0.003, pts_e.amax(0) + 0.003
+    xs = torch.arange(float(lo[0]), float(hi[0]) + cell, cell, dtype=torch.float64)
+    zs = torch.arange(float(lo[2]), float(hi[2]) + cell, cell, dtype=torch.float64)
+    ys = torch.linspace(float(lo[1]) + 0.003, float(hi[1]) - 0.003, 7, dtype=torch.float64)
+    X, Y, Z = torch.meshgrid(xs, ys, zs, indexing="ij")
+    p = torch.stack((X, Y, Z), -1).reshape(-1, 3)
+    p_obj = geo.transform_points(geo.invert(T), p)
+    obj_cpu = obj if str(getattr(obj, "device", "cpu")) == "cpu" else obj.to(device="cpu")
+    d, _ = obj_cpu.sdf(p_obj, compute_grad=False)
+    dmin = d.reshape(len(xs), len(ys), len(zs)).amin(1)
+    gen = contourpy.contour_generator(
+        np.asarray(xs), np.asarray(zs), np.asarray(dmin.T), line_type="Separate"
+    )
+    return [ln for ln in gen.lines(0.0) if len(ln) > 2]
+
+
+def plot_pose_samples(
+    result: Any,
+    event: Any,
+    path: str | Path,
+    init: dict[str, torch.Tensor] | None = None,
+    trial: int = 0,
+) -> Path:
+    """The paper's first figure: pose particles of both objects drawn as object outlines in
+    their hand planes (x-z of each E), from the initial distribution (left) and after the last
+    SCOPE iteration (right, coloured by weight); the true pose in black, the finger pad (18 mm
+    square at E's origin) in grey, the true contact point as a red star.
+
+    ``init``: the initial particles ``{"poker": (B, N_opp, 3), ...}``; without it the left
+    column shows the first iteration's kept pairs.
+    """
+    plt = _plt()
+    from matplotlib.patches import Rectangle
+
+    batched = result.history[0]["weights"].dim() == 2
+    tr = trial if batched else None
+    ev = event[tr] if tr is not None and len(event.batch_shape) else event
+    fig, axes = plt.subplots(2, 2, figsize=(12, 10.5))
+    cmap = plt.get_cmap("plasma_r")
+    for row, k in enumerate(("poker", "tool")):
+        m = getattr(ev, k)
+        nominal = result.nominal[k].to(torch.float64)
+        lines = _silhouette_lines(m.object, nominal)
+        if init is not None:
+            first = (_take(init[k], tr, 2), None, "initial distribution (samples)")
+        else:
+            h0 = result.history[0]
+            first = (_take(h0[f"xzt_{k}"], tr, 2), _take(h0["weights"], tr, 1), "iteration 1")
+        hl = result.history[-1]
+        last = (
+            _take(hl[f"xzt_{k}"], tr, 2),
+            _take(hl["weights"], tr, 1),
+            f"after {len(result.history)} SCOPE iterations",
+        )
+        x_true = true_xzt(result, ev.truth, k)
+        c_e = geo.transform_points(
+            geo.invert(m.T_world_ee.to(torch.float64)),
+            ev.truth.contact_point.to(torch.float64)[None],
+        )[0]
+        for col, (xzt, w, title) in enumerate((first, last)):
+            ax = axes[row, col]
+            xzt = xzt.to(torch.float64)
+            wn = None if w is None else (w / w.max()).tolist()
+            for i in range(xzt.shape[0]):
+                T = geo.se2_to_matrix(xzt[i])
+                color = "tab:blue" if wn is None else cmap(0.3 + 0.7 * wn[i])
+                alpha = 0.55 if wn is None else 0.3 + 0.6 * wn[i]
+                for ln in lines:
+                    q = torch.tensor(ln, dtype=torch.float64)
+                    p3 = torch.stack((q[:, 0], torch.zeros(len(q), dtype=q.dtype), q[:, 1]), -1)
+                    pe = geo.transform_points(T, p3)
+                    ax.plot(
+                        (100 * pe[:, 0]).tolist(),
+                        (100 * pe[:, 2]).tolist(),
+                        color=color,
+                        lw=1.0,
+                        alpha=alpha,
+                    )
+            Tt = geo.se2_to_matrix(x_true)
+            for j, ln in enumerate(lines):
+                q = torch.tensor(ln, dtype=torch.float64)
+                p3 = torch.stack((q[:, 0], torch.zeros(len(q), dtype=q.dtype), q[:, 1]), -1)
+                pe = geo.transform_points(Tt, p3)
+                ax.plot(
+                    (100 * pe[:, 0]).tolist(),
+                    (100 * pe[:, 2]).tolist(),
+                    color="black",
+                    lw=2.2,
+                    label="true pose" if j == 0 else None,
+                )
+            ax.add_patch(
+                Rectangle(
+                    (-0.9, -0.9), 1.8, 1.8, color="0.5", alpha=0.6, label="finger pad (18 mm)"
+                )
+            )
+            ax.scatter(
+                [100 * float(c_e[0])],
+                [100 * float(c_e[2])],
+                marker="*",
+                s=220,
+                color="red",
+                zorder=5,
+                label="true contact",
+            )
+            ax.set_aspect("equal")
+            ax.grid(alpha=0.3)
+            ax.set_xlabel("x_E (cm)")
+            ax.set_ylabel("z_E (cm)")
+            ax.set_title(f"{_LABELS[k]}: {title}", fontsize=11)
+            if col == 0:
+                ax.legend(fontsize=8, loc="best")
+        # same limits on both columns of a row
+        xl = [min(a.get_xlim()[0] for a in axes[row]), max(a.get_xlim()[1] for a in axes[row])]
+        yl = [min(a.get_ylim()[0] for a in axes[row]), max(a.get_ylim()[1] for a in axes[row])]
+        for a in axes[row]:
+            a.set_xlim(*xl)
+            a.set_ylim(*yl)
+    trial_txt = f"trial {trial}" if tr is not None else "one trial"
+    fig.suptitle(
+        f"Pose particles in the hand planes, {trial_txt} (outlines; right: darker and "
+        "more opaque = higher weight)",
+        fontsize=12,
+    )
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+_COLS = (
+    ("poker_trans_cm", "poker translation (cm)"),
+    ("poker_rot_deg", "poker rotation (deg)"),
+    ("tool_trans_cm", "tool translation (cm)"),
+    ("tool_rot_deg", "tool rotation (deg)"),
+)
+
+
+def plot_rows(rows: list[dict[str, Any]], labels: list[str], path: str | Path, title: str) -> Path:
+    """Table rows (ablation / sweep) as grouped bars: ours (mean +- std over trials) beside the
+    paper's (mean +- std, real robot), one panel per column and one for E_agg."""
+    plt = _plt()
+    import numpy as np
+
+    fig, axs = plt.subplots(2, 3, figsize=(15, 8.5))
+    axes = axs.reshape(-1)
+    x = np.arange(len(rows))
+    wbar = 0.38
+    for ax, (col, name) in zip(axes[:4], _COLS, strict=True):
+        ours = [r[col]["mean"] for r in rows]
+        ours_s = [r[col]["std"] for r in rows]
+        ax.bar(
+            x - wbar / 2,
+            ours,
+            wbar,
+            yerr=ours_s,
+            capsize=3,
+            color="tab:green",
+            label="scope_torch (simulator)",
+        )
+        if any("paper" in r for r in rows):
+            pm = [r.get("paper", {}).get(col, np.nan) for r in rows]
+            ps = [r.get("paper_std", {}).get(col, 0.0) for r in rows]
+            ax.bar(
+                x + wbar / 2, pm, wbar, yerr=ps, capsize=3, color="0.6", label="paper (real robot)"
+            )
+        ax.set_title(name, fontsize=10)
+        ax.set_xticks(x)
+        ax.set_xticklabels(labels, rotation=40, ha="right", fontsize=8)
+        ax.grid(axis="y", alpha=0.3)
+    ax = axes[4]
+    ax.bar(
+        x - wbar / 2,
+        [r["e_agg"] for r in rows],
+        wbar,
+        color="tab:green",
+        label="scope_torch (simulator)",
+    )
+    if any("paper" in r for r in rows):
+        ax.bar(
+            x + wbar / 2,
+            [r.get("paper", {}).get("e_agg", np.nan) for r in rows],
+            wbar,
+            color="0.6",
+            label="paper (real robot)",
+        )
+    ax.set_title("E_agg (of the means)", fontsize=10)
+    ax.set_xticks(x)
+    ax.set_xticklabels(labels, rotation=40, ha="right", fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    handles, names = axes[0].get_legend_handles_labels()
+    axes[5].set_axis_off()
+    axes[5].legend(
+        handles, names, loc="center", fontsize=11, title="bars: mean; whiskers: std over trials"
+    )
+    fig.suptitle(title, fontsize=12)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_saturation(rows: list[dict[str, Any]], path: str | Path, title: str = "") -> Path:
+    """Sweep rows over N_clp and N_opp: E_agg (mean, with the std of the per-trial E_agg) against
+    N_clp for each N_opp, and against N_opp for each N_clp (log2 axes)."""
+    plt = _plt()
+    import numpy as np
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6))
+    for ax, (xkey, gkey) in zip(axes, (("n_clp", "n_opp"), ("n_opp", "n_clp")), strict=True):
+        groups = sorted({r[gkey] for r in rows})
+        xs_all: set[int] = set()
+        for g in groups:
+            sel = sorted((r for r in rows if r[gkey] == g), key=lambda r: r[xkey])
+            if len(sel) < 2:
+                continue
+            xs = [r[xkey] for r in sel]
+            xs_all.update(xs)
+            ys = [r["e_agg"] for r in sel]
+            es = [
+                float(np.std(r.get("e_agg_per_trial", [0.0]), ddof=1))
+                if len(r.get("e_agg_per_trial", [])) > 1
+                else 0.0
+                for r in sel
+            ]
+            line = ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=f"{gkey} = {g}")
+            color = line.lines[0].get_color()
+            pp = [(r[xkey], r["paper"]["e_agg"]) for r in sel if "paper" in r]
+            if pp:
+                ax.scatter(
+                    *zip(*pp, strict=True),
+                    marker="x",
+                    color=color,
+                    s=60,
+                    zorder=5,
+                    label=f"paper, {gkey} = {g}",
+                )
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(sorted(xs_all))
+        ax.set_xticklabels([str(v) for v in sorted(xs_all)])
+        ax.minorticks_off()
+        ax.set_xlabel(xkey.replace("n_", "N_"))
+        ax.set_ylabel("E_agg (bars: std of per-trial E_agg)")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    fig.suptitle(title or "Where accuracy saturates: E_agg over N_clp and N_opp", fontsize=12)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_scaling(scaling: dict[str, Any], path: str | Path) -> Path:
+    """Benchmark scaling (``scope_torch.bench``): trial time against N_opp and N_clp on log-log
+    axes, total and split into CPFGrasp and pair-loss time, with the fitted exponents."""
+    plt = _plt()
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6))
+    for ax, key in zip(axes, ("n_opp", "n_clp"), strict=True):
+        sw = scaling.get(key)
+        if not sw:
+            ax.set_axis_off()
+            continue
+        n = sw["values"]
+        for part, style, lab in (
+            ("total_s", "-o", "trial"),
+            ("cpf_s", "--s", "CPFGrasp"),
+            ("pair_s", ":^", "pair losses"),
+        ):
+            ax.plot(n, sw[part], style, label=f"{lab} (slope {sw['exponent'][part]:.2f})")
+        # guide lines through the last point of the part they describe
+        rp, rc = sw["pair_s"][-1], sw["cpf_s"][-1]
+        ax.plot(
+            n,
+            [rp * (v / n[-1]) ** 2 for v in n],
+            color="0.55",
+            lw=0.9,
+            label="slope 2 (N^2 pair cost)",
+        )
+        ax.plot(n, [rc * (v / n[-1]) for v in n], color="0.8", lw=0.9, label="slope 1")
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xticks(n)
+        ax.set_xticklabels([str(v) for v in n])
+        ax.minorticks_off()
+        fixed = sw["fixed"]
+        ax.set_xlabel(
+            key.replace("n_", "N_") + f"  ({', '.join(f'{a}={b}' for a, b in fixed.items())})"
+        )
+        ax.set_ylabel("seconds per trial")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"SCOPE trial time scaling ({scaling.get('threads', '?')} thread(s))", fontsize=12)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path

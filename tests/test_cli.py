@@ -1,0 +1,154 @@
+"""Smoke tests of the ``scope-torch`` command: info, eval, bench (tiny configs, JSON schemas)."""
+
+import importlib.util
+import json
+
+import pytest
+import torch
+
+from scope_torch import evaluate
+from scope_torch.cli import main
+
+TINY = ["--n-os", "1", "--n-cs", "2", "--threads", "1", "--quiet"]
+STAT = {"mean", "std"}
+HAVE_MPL = importlib.util.find_spec("matplotlib") is not None  # the figures need it
+COLS = ("poker_trans_cm", "poker_rot_deg", "tool_trans_cm", "tool_rot_deg")
+
+
+@pytest.fixture(autouse=True)
+def _keep_threads():
+    n = torch.get_num_threads()
+    yield
+    torch.set_num_threads(n)
+
+
+def _check_row(row, trials):
+    for c in COLS:
+        assert set(row[c]) >= STAT, c
+        assert row[c]["mean"] >= 0 and row[c]["std"] >= 0
+    assert isinstance(row["e_agg"], float) and row["e_agg"] > 0
+    assert len(row["e_agg_per_trial"]) == trials
+    assert row["trials"] == trials
+
+
+def test_info(capsys):
+    assert main(["info"]) == 0
+    out = capsys.readouterr().out
+    assert "objects" in out and "wrench" in out and "poker" in out
+
+
+def test_eval_cpfgrasp_json(tmp_path, capsys):
+    path = tmp_path / "cpf.json"
+    rc = main(
+        ["eval", "cpfgrasp", "--trials", "2", "--n-cs", "3", "--threads", "1", "--json", str(path)]
+    )
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "paper (real robot)" in out and "4.36" in out
+    res = json.loads(path.read_text())
+    assert res["trials"] == 2 and len(res["per_trial"]) == 2
+    assert res["mean_error_mm"] >= 0 and res["paper"]["mean_error_mm"] == 4.36
+    assert res["config"]["n_steps"] == 3
+
+
+def test_eval_ablation_json_plot_quiet(tmp_path, capsys):
+    path = tmp_path / "abl.json"
+    plot = ["--plot", str(tmp_path / "fig")] if HAVE_MPL else []
+    argv = ["eval", "ablation", "--trials", "2", "--n-opp", "4", "--n-clp", "6", *TINY]
+    rc = main([*argv, "--json", str(path), *plot])
+    assert rc == 0
+    cap = capsys.readouterr()
+    assert "sampled" not in cap.err  # --quiet: no progress bar, no messages
+    assert "L_P, L_C, L_F" in cap.out and "paper (real robot)" in cap.out
+    rows = json.loads(path.read_text())
+    assert isinstance(rows, list) and len(rows) == 7
+    assert [r["losses"] for r in rows][-1] == ["L_P", "L_C", "L_F"]
+    assert len({tuple(r["losses"]) for r in rows}) == 7
+    for r in rows:
+        _check_row(r, 2)
+        assert set(r["paper"]) == {*COLS, "e_agg"} and set(r["paper_std"]) == set(COLS)
+    for name in ("ablation.png", "results.png", "pose_samples.png") if HAVE_MPL else ():
+        f = tmp_path / "fig" / name
+        assert f.exists() and f.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_eval_sweep_json(tmp_path, capsys):
+    path = tmp_path / "sweep.json"
+    loud = [a for a in TINY if a != "--quiet"]
+    rc = main(["eval", "sweep", "--trials", "2", *loud, "--json", str(path)])
+    assert rc == 0
+    cap = capsys.readouterr()
+    assert "sampled 2 events" in cap.err  # without --quiet the messages go to stderr
+    rows = json.loads(path.read_text())
+    assert [(r["n_clp"], r["n_opp"]) for r in rows] == [(10, 5), (10, 10), (20, 5), (20, 10)]
+    for r in rows:
+        _check_row(r, 2)
+        assert "paper" in r
+    assert "N_clp 20, N_opp 10" in cap.out
+
+
+def test_extended_grid_reaches_80_and_40():
+    g = evaluate.extended_grid()
+    assert set(evaluate.PAPER_SWEEP) <= set(g)
+    assert (80, 10) in g and (20, 40) in g and len(g) == len(set(g))
+
+
+def test_bench_quick_json(tmp_path, capsys):
+    pytest.importorskip("cvxpy")
+    path = tmp_path / "bench.json"
+    rc = main(
+        [
+            "bench",
+            "--quick",
+            "--threads",
+            "1",
+            "--n-os",
+            "1",
+            "--n-cs",
+            "2",
+            "--trials",
+            "2",
+            "--solves",
+            "6",
+            "--quiet",
+            "--json",
+            str(path),
+        ]
+    )
+    assert rc == 0
+    cap = capsys.readouterr()
+    assert "bench:" not in cap.err
+    assert "speed-up" in cap.out and "cvxpy" in cap.out
+    r = json.loads(path.read_text())
+    for k in (
+        "scope_trial_s",
+        "reference_trial_s",
+        "speedup",
+        "nnls_per_s",
+        "batched_trials_per_s",
+        "threads",
+        "torch_version",
+        "cpu_model",
+    ):
+        assert k in r, k
+    assert r["threads"] == 1 and r["speedup"] > 0
+    assert set(r["nnls_per_s"]) == {"cone_nnls_from_frame", "nnls"}
+    assert set(r["nnls_per_s"]["nnls"]) == {"float32", "float64"}
+    assert r["reference"]["solves_per_trial"] == 1 * 10 * 2 * 2 * 20
+    agree = r["reference"]["agreement"]
+    assert agree["within_1e-3"] == agree["n"] == 6
+    assert r["scaling"]["n_opp"]["values"] == [5, 10, 20]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+@pytest.mark.parametrize("cmd", [["bench", "--quick"], ["eval", "ablation", "--trials", "1"]])
+def test_device_cuda_clear_error_on_cpu(cmd, capsys):
+    assert main([*cmd, "--device", "cuda"]) == 2
+    assert "CUDA not available" in capsys.readouterr().err
+
+
+def test_missing_module_and_checkpoint_errors(capsys):
+    with pytest.raises(evaluate.CLIError, match="not in this installation"):
+        evaluate._lazy("no_such_module_xyz", "f", command="eval x")
+    assert main(["eval", "prior", "--trials", "1"]) == 2
+    assert "--checkpoint" in capsys.readouterr().err
