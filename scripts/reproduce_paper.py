@@ -745,15 +745,10 @@ def _markdown(meta: dict[str, Any], docs: Path, cpf, abl, sweep, bench, pen=None
         "`--device cuda` on `bench` and `eval` moves the events and objects with "
         "`.to(device=...)` (`ContactEvent.to`, `ArmMeasurement.to`, `ObjectModel.to` exist) and "
         "runs the same code; on a machine without CUDA both commands stop with `CUDA not "
-        "available`. This machine has no GPU, so the CUDA path is untested here. Reading the "
-        "code, SCOPE would not yet run on a GPU: `Scope.run` makes a CPU `torch.Generator`, "
-        "and `Scope._sample_init`, `_pose_noise` and `_pick_valid` draw with `torch.rand(..., "
-        "generator=gen)` and build `torch.tensor(init_box / pose_noise)` without `device=`, so "
-        "the initial pose particles are CPU tensors that `grasp_valid` hands to a CUDA "
-        "`ObjectModel.sdf` (which refuses points on another device); `CPFGrasp.draw` passes "
-        "`device=` together with that CPU generator, which torch rejects. A generator on the "
-        "event's device and `device=` on those draws would unblock it; NNLS, the SDF, the "
-        "surface tables and the resampler already follow their inputs' device."
+        "available`. This machine has no GPU, so the CUDA path is untested here. `Scope.run` "
+        "draws its generator and every random tensor on the event's device; NNLS, the SDF, "
+        "the surface tables and the resampler follow their inputs' device. A CUDA run is "
+        "still to be done on a machine that has one."
     )
     L.append("")
     L.append("## What is not reproduced")
