@@ -144,7 +144,9 @@ def pick_valid(
             f"validity (pad centre within {grasp_tol * 1e3:.1f} mm of the surface); check the "
             "gripper width, the nominal grasp and the prior's box"
         )
-    key = valid.to(cand.dtype) + 0.5 * torch.rand(valid.shape, dtype=cand.dtype, generator=gen)
+    key = valid.to(cand.dtype) + 0.5 * torch.rand(
+        valid.shape, dtype=cand.dtype, device=cand.device, generator=gen
+    )
     top = key.topk(n, dim=-1).indices
     ok = torch.gather(valid, -1, top)
     fill = torch.multinomial(

@@ -362,25 +362,10 @@ class Scope:
     def _pick_valid(
         self, cand: torch.Tensor, valid: torch.Tensor, n: int, gen: torch.Generator, k: str
     ) -> torch.Tensor:
-        frac = valid.to(cand.dtype).mean(-1)
-        if bool((frac < self.config.min_acceptance).any()):
-            raise ValueError(
-                f"SCOPE could not initialise the {k} pose particles: only "
-                f"{float(frac.min()) * 100:.2f}% of {cand.shape[-2]} candidates in the initial box "
-                f"satisfy grasp validity (pad centre within {self.config.grasp_tol * 1e3:.1f} mm "
-                "of the surface); check the gripper width, the nominal grasp and init_box"
-            )
-        # valid candidates first, in random order; fill any shortfall with random valid repeats
-        key = valid.to(cand.dtype) + 0.5 * torch.rand(
-            valid.shape, dtype=cand.dtype, device=cand.device, generator=gen
-        )
-        top = key.topk(n, dim=-1).indices
-        ok = torch.gather(valid, -1, top)
-        fill = torch.multinomial(
-            valid.reshape(-1, valid.shape[-1]).to(cand.dtype), n, replacement=True, generator=gen
-        ).reshape(top.shape)
-        pick = torch.where(ok, top, fill)
-        return torch.gather(cand, -2, pick[..., None].expand(*pick.shape, 3))
+        from .priors import pick_valid  # shared with UniformBoxPrior: same generator use
+
+        c = self.config
+        return pick_valid(cand, valid, n, gen, k, c.min_acceptance, c.grasp_tol)
 
     def _pose_noise(self, xzt: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         half = torch.tensor(self.config.pose_noise, dtype=xzt.dtype, device=xzt.device)

@@ -173,3 +173,9 @@ def test_bad_inputs(event):
     not_obj = dataclasses.replace(event.tool, object="wrench")
     with pytest.raises(TypeError, match="ObjectModel"):
         Scope().run(ContactEvent(event.poker, not_obj, event.truth))
+
+
+def test_initialisation_refuses_a_box_with_almost_no_valid_grasp(event):
+    far = {"poker": (0.3, 0.3, 3.0), "tool": (0.3, 0.3, 3.0)}
+    with pytest.raises(ValueError, match="could not initialise the .* pose particles"):
+        Scope(ScopeConfig(init_box=far, min_acceptance=0.5, **FAST)).run(event, seed=0)
