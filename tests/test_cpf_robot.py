@@ -24,23 +24,12 @@ from scope_torch.cpf_robot import (
     sample_primitive_surface,
 )
 from scope_torch.dynamics import dynamics_model
-from scope_torch.robot import load_robot
 
 D = torch.float64
 SMALL = RobotCPFConfig(n_particles=50, n_init=1000, n_steps=15)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def panda():
-    return load_robot("panda")
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

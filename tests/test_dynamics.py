@@ -15,23 +15,12 @@ import pytest
 import torch
 
 from scope_torch.dynamics import RigidBodyDynamics, dynamics_model
-from scope_torch.robot import load_robot
 
 D = torch.float64
 N_STATES = 20
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def panda():
-    return load_robot("panda")
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

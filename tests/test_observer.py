@@ -16,7 +16,6 @@ from scope_torch.observer import (
     measurement_from_joint_data,
     simulate_contact_trajectory,
 )
-from scope_torch.robot import load_robot
 
 D = torch.float64
 K = 50.0  # observer gain (1/s): time constant 20 ms
@@ -26,17 +25,7 @@ Q0 = torch.tensor(
 )
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def panda():
-    return load_robot("panda")
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -283,3 +283,26 @@ def solve_ik(
         q[miss] = torch.where(ok2[:, None], q2, q[miss])
         ok[miss] = ok2
     return q, ok
+
+
+def run_plans(ctx: Any, plans: list, solve_round: Any, max_tries: int) -> list:
+    """Drive per-event sampling plans for at most ``max_tries`` rounds.
+
+    Each round, every unfinished plan proposes a batch of candidates (``plan.propose()``, None
+    when it has nothing to try) and ``solve_round(ctx, plans, proposals)`` checks them all at
+    once (IK is batched across events). Returns the plans that are still unfinished.
+    """
+    for _ in range(max_tries):
+        pending = [pl for pl in plans if pl.done is None]
+        if not pending:
+            break
+        props = [pl.propose() for pl in pending]
+        live = [(pl, pr) for pl, pr in zip(pending, props, strict=True) if pr is not None]
+        if live:
+            solve_round(ctx, [a for a, _ in live], [b for _, b in live])
+    return [pl for pl in plans if pl.done is None]
+
+
+def rejection_summary(stats: dict) -> dict:
+    """The rejection counters and IK outcomes of a plan's statistics, for error messages."""
+    return {k: v for k, v in stats.items() if k.startswith(("rejected", "ik_"))}

@@ -36,8 +36,10 @@ from ._common import (
     SimulationError,
     event_generator,
     load_rig_cached,
+    rejection_summary,
     resolve_object,
     rig_arms,
+    run_plans,
     single_thread,
     solve_ik,
     uniform,
@@ -398,19 +400,11 @@ def _run(n, obj, seed, noise, config, options) -> list[PokeEvent]:
     with single_thread():
         ctx = _PokeContext(obj, noise, cfg)
         plans = [_PokePlan(ctx, seed, i) for i in range(n)]
-        for _ in range(cfg.max_tries):
-            pending = [pl for pl in plans if pl.done is None]
-            if not pending:
-                break
-            props = [pl.propose() for pl in pending]
-            live = [(pl, pr) for pl, pr in zip(pending, props, strict=True) if pr is not None]
-            if live:
-                _solve_round(ctx, [a for a, _ in live], [b for _, b in live])
-        failed = [pl for pl in plans if pl.done is None]
+        failed = run_plans(ctx, plans, _solve_round, cfg.max_tries)
         if failed:
             pl = failed[0]
             st = pl.stats
-            reasons = {k: v for k, v in st.items() if k.startswith(("rejected", "ik_"))}
+            reasons = rejection_summary(st)
             raise SimulationError(
                 f"could not place a poke on {ctx.obj.name!r} for event {pl.index} (seed {seed})"
                 f" after max_tries={cfg.max_tries} tries of {cfg.contact_batch} contacts: "
