@@ -99,6 +99,9 @@ class ArmMeasurement:
         self.T_world_ee = _as_tensor(self.T_world_ee, "T_world_ee")
         dtype = self.T_world_ee.dtype
         _check(self.T_world_ee, (4, 4), "T_world_ee", None)
+        from .geometry import check_transform
+
+        check_transform(self.T_world_ee, "T_world_ee")
         batch = self.T_world_ee.shape[:-2]
         self.wrench = _as_tensor(self.wrench, "wrench", dtype)
         _check(self.wrench, (6,), "wrench", batch)

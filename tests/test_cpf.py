@@ -179,3 +179,11 @@ def test_bad_inputs(hex_key):
         CPFGrasp().run(m.wrench)
     with pytest.raises(ValueError, match="n_particles"):
         CPFConfig(n_particles=0)
+
+
+def test_measurement_refuses_a_non_rigid_hand_pose(hex_key):
+    m, _, _ = make_measurement(hex_key, 100)
+    bad = m.T_world_ee.clone()
+    bad[:3, :3] *= 1.1  # a scaled rotation block: not a pose
+    with pytest.raises(ValueError, match="T_world_ee is not a rigid transform"):
+        ArmMeasurement(bad, m.wrench, m.wrench_cov, hex_key)

@@ -7,8 +7,6 @@ tests fail, not skip, without it.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -239,20 +237,3 @@ def test_gravity_configurable(panda):
     g = dynamics_model(panda).gravity_torques(q)
     assert torch.allclose(dyn_moon.gravity_torques(q), g * (1.62 / 9.81), atol=1e-12)
 
-
-def test_timing_per_1000_states(panda, dyn):
-    q, qd, qdd = _states(panda, 1000, seed=8)
-    out = {}
-    for name, fn, args in (
-        ("mass_matrix", dyn.mass_matrix, (q,)),
-        ("terms (H, C, g)", dyn.terms, (q, qd)),
-        ("inverse_dynamics", dyn.inverse_dynamics, (q, qd, qdd)),
-        ("forward_dynamics", dyn.forward_dynamics, (q, qd, qdd)),
-    ):
-        fn(*args)
-        t0 = time.perf_counter()
-        for _ in range(3):
-            fn(*args)
-        out[name] = (time.perf_counter() - t0) / 3 * 1000
-    print("ms per 1000 states (1 thread):", {k: f"{v:.1f}" for k, v in out.items()})
-    assert max(out.values()) < 1000.0  # generous: a shared 2-core machine

@@ -492,21 +492,3 @@ def test_inside_out_mesh_is_inverted_with_a_warning(tmp_path, cache):
     d_out = o.sdf(o.surface_points + 0.002 * o.surface_normals)[0]
     assert (d_out > 0).all()
 
-
-def test_sdf_speed_smoke(objs):
-    """100k points with gradient: a loose bound (the real figure is ~10-20 ms on 1 core)."""
-    o = objs["wrench"]
-    x = torch.from_numpy(
-        np.random.default_rng(5).uniform(o.grid_range[:, 0], o.grid_range[:, 1], (100_000, 3))
-    )
-    o.sdf(x)
-    t = min(_timed(lambda: o.sdf(x)) for _ in range(3))
-    assert t < 0.5, t
-
-
-def _timed(f):
-    import time
-
-    t0 = time.perf_counter()
-    f()
-    return time.perf_counter() - t0

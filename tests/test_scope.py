@@ -119,8 +119,13 @@ def test_run_batch(event):
     assert res.estimate()["tool"].shape == (3, 4, 4)
     errs = metrics.pose_errors(res, events.truth)
     assert errs["tool"]["trans_cm"].shape == (3,)
-    # one trial of the batch matches the estimator's quality on its own (same event)
     assert torch.isfinite(errs["e_agg"]).all()
+    # each trial's contact particles sit on its own tool, carried by its own hand pose
+    for k in ("poker", "tool"):
+        bel, T_ee = res.contacts[k], res.poses[k].T_ee_obj  # (3, n_opp, ...)
+        T_w = getattr(events, k).T_world_ee[:, None] @ T_ee  # (3, n_opp, 4, 4)
+        expect = geo.transform_points(T_w, bel.points_obj)
+        assert torch.allclose(bel.points_world, expect, atol=1e-12), k
     with pytest.raises(ValueError, match="one batch dimension"):
         Scope(cfg).run_batch(event)
 
@@ -129,7 +134,13 @@ def test_init_from_previous_result(event):
     cfg = ScopeConfig(**FAST)
     first = Scope(cfg).run(event, seed=0)
     second = Scope(cfg).run(event, seed=1, init=first)
-    assert second.history[0]["xzt_tool"].shape == (cfg.n_opp, 3)
+    # the first iteration starts from the given particles: every kept pose is one of them
+    # moved by at most one step of the pose noise
+    half = torch.tensor(cfg.pose_noise, dtype=D)
+    for k in ("poker", "tool"):
+        kept = second.history[0][f"xzt_{k}"]  # (n_opp, 3)
+        gap = (kept[:, None, :] - first.particles[k][None, :, :]).abs()  # (kept, init, 3)
+        assert bool((gap <= half + 1e-12).all(-1).any(-1).all()), k
     with pytest.raises(ValueError, match="init"):
         Scope(cfg).run(event, init={"poker": torch.zeros(3, 3), "tool": torch.zeros(3, 3)})
 
