@@ -236,4 +236,3 @@ def test_gravity_configurable(panda):
     q = _states(panda, 3, seed=7)[0]
     g = dynamics_model(panda).gravity_torques(q)
     assert torch.allclose(dyn_moon.gravity_torques(q), g * (1.62 / 9.81), atol=1e-12)
-

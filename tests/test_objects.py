@@ -491,4 +491,3 @@ def test_inside_out_mesh_is_inverted_with_a_warning(tmp_path, cache):
     assert o.sdf(torch.zeros(1, 3))[0].item() < 0
     d_out = o.sdf(o.surface_points + 0.002 * o.surface_normals)[0]
     assert (d_out > 0).all()
-
