@@ -298,12 +298,12 @@ def _agreement(problems: list[dict[str, Any]], cvx: dict[str, Any]) -> dict[str,
 
 # ------------------------------------------------------------------------------ SCOPE timing
 class _PartTimer:
-    """Times ``scope.cpf.run`` and ``scope._pair_losses`` of one Scope instance (instance
+    """Times ``scope.cpf.run_many`` and ``scope._pair_losses`` of one Scope instance (instance
     attributes shadow the methods; the class and other instances are untouched)."""
 
     def __init__(self, scope: Any, device: torch.device) -> None:
         self.t = {"cpf_s": 0.0, "pair_s": 0.0}
-        cpf_run, pair = scope.cpf.run, scope._pair_losses
+        cpf_run, pair = scope.cpf.run_many, scope._pair_losses
 
         def timed(fn: Callable, key: str) -> Callable:
             def wrapper(*a: Any, **kw: Any) -> Any:
@@ -315,7 +315,7 @@ class _PartTimer:
 
             return wrapper
 
-        scope.cpf.run = timed(cpf_run, "cpf_s")
+        scope.cpf.run_many = timed(cpf_run, "cpf_s")
         scope._pair_losses = timed(pair, "pair_s")
 
     def reset(self) -> None:

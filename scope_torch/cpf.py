@@ -27,8 +27,8 @@ import torch
 
 from . import geometry as geo
 from .events import ArmMeasurement, check_covariance
-from .nnls import cone_nnls_from_frame, friction_cone_edges
-from .resample import low_variance_resample, normalize_log_weights
+from .nnls import cone_nnls_from_frame, cone_nnls_gram, friction_cone_edges
+from .resample import low_variance_resample
 
 __all__ = [
     "CPFConfig",
@@ -66,6 +66,10 @@ class CPFConfig:
             "scored" (not in the paper: score every surface sample of the region once and draw
             the initial particles from that discrete posterior; robust against a filter that
             never visits the true contact's neighbourhood, at the cost of one fit per sample).
+        evaluate: how particle costs are computed (the filter is the same): "particles" solves
+            each particle's QP at every step; "table" solves every region sample's QP once per
+            run and looks costs up (see :class:`CPFGrasp`); "auto" (default) picks "table" for
+            regions of at most ``TABLE_RATIO * n_particles * n_steps`` samples.
     """
 
     n_particles: int = 40
@@ -79,10 +83,15 @@ class CPFConfig:
     min_force_sigma: float = 3.0
     record_history: bool = False
     init: str = "uniform"
+    evaluate: str = "auto"
 
     def __post_init__(self) -> None:
         if self.init not in ("uniform", "scored"):
             raise ValueError(f"CPFConfig.init must be 'uniform' or 'scored', got {self.init!r}")
+        if self.evaluate not in ("auto", "table", "particles"):
+            raise ValueError(
+                f"CPFConfig.evaluate must be 'auto', 'table' or 'particles', got {self.evaluate!r}"
+            )
         for name in ("n_particles", "n_steps", "n_edges"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -304,10 +313,185 @@ def _tables_as(tab: dict[str, Any], dtype: torch.dtype, device: Any) -> tuple[to
     return tab["by_dtype"][key]
 
 
+class _MultiSnapper:
+    """Several objects' :class:`SurfaceSnapper` tables side by side, so that one lookup snaps
+    the particles of every object (each to its own object's samples) in the same few ops.
+
+    Indices are global: object ``o``'s samples occupy ``[start_o, start_o + R_o)``. A query
+    ``x (..., n_obj, N, 3)`` holds object ``o``'s particles at position ``o`` of the object
+    axis. The result equals each object's own ``SurfaceSnapper.snap`` plus ``start_o``
+    (the same cell and candidate tables, indexed through global offsets).
+    """
+
+    def __init__(self, snappers: list[SurfaceSnapper], starts: list[int]) -> None:
+        k = max(s.knn.shape[1] for s in snappers)
+        knn, cells, cell_start = [], [], []
+        n_cells = 0
+        for s, st in zip(snappers, starts, strict=True):
+            kk = s.knn
+            if kk.shape[1] < k:  # pad with the sample itself (never nearer than itself)
+                kk = torch.cat((kk, kk[:, :1].expand(-1, k - kk.shape[1])), 1)
+            knn.append(kk + st)
+            cells.append(s.cell_nearest + st)
+            cell_start.append(n_cells)
+            n_cells += s.cell_nearest.numel()
+        self.cell = snappers[0].cell
+        if any(s.cell != self.cell for s in snappers):
+            raise ValueError("snappers must share one cell size")
+        lo = torch.stack([s.lo for s in snappers])[:, None, :]  # (n_obj, 1, 3)
+        dims = torch.stack([s.dims for s in snappers])[:, None, :]
+        strides = torch.stack(
+            (dims[..., 1] * dims[..., 2], dims[..., 2], torch.ones_like(dims[..., 2])), -1
+        )
+        self._f64 = {
+            "points": torch.cat([s.points for s in snappers], 0),
+            "neg_lo": -lo / self.cell,  # grid coordinate u = x / cell - lo / cell
+            "top": (dims - 1).to(torch.float64),
+            "strides": strides.to(torch.float64),
+            "cell_start": torch.tensor(cell_start, dtype=torch.float64)[:, None],
+        }
+        self._long = {"cell_nearest": torch.cat(cells), "knn": torch.cat(knn, 0)}
+        self._cache: dict[tuple, tuple[torch.Tensor, ...]] = {}
+
+    def snap(self, x: torch.Tensor) -> torch.Tensor:
+        key = (x.dtype, str(x.device))
+        if key not in self._cache:
+            f = {k: v.to(dtype=x.dtype, device=x.device) for k, v in self._f64.items()}
+            if x.dtype != torch.float64:  # cell indices must stay exact integers
+                f["strides"] = self._f64["strides"].to(x.device)
+                f["cell_start"] = self._f64["cell_start"].to(x.device)
+            self._cache[key] = (
+                f["points"],
+                f["neg_lo"],
+                torch.zeros_like(f["top"]),
+                f["top"],
+                f["strides"],
+                f["cell_start"],
+                self._long["cell_nearest"].to(x.device),
+                self._long["knn"].to(x.device),
+            )
+        pts, neg_lo, zero, top, strides, cstart, cell_nearest, knn = self._cache[key]
+        u = torch.round(torch.add(neg_lo, x, alpha=1.0 / self.cell))  # nearest grid node
+        u = torch.clamp(u, zero, top)
+        flat = ((u.to(strides.dtype) * strides).sum(-1) + cstart).long()
+        cand = knn[cell_nearest[flat]]  # (..., n_obj, N, k) global
+        d = (pts[cand] - x[..., None, :]).square().sum(-1)
+        return torch.gather(cand, -1, d.argmin(-1, keepdim=True))[..., 0]
+
+
+def _lockstep_tables(objs: list[Any], use_contact_region: bool) -> dict[str, Any]:
+    """The region tables of several objects concatenated (cached on the first object)."""
+    cache = _object_cache(objs[0])
+    key = ("lockstep", bool(use_contact_region), tuple(id(o) for o in objs))
+    hit = cache.get(key)
+    if hit is not None and all(a is b for a, b in zip(hit["objs"], objs, strict=True)):
+        return hit
+    tabs = [surface_tables(o, use_contact_region) for o in objs]
+    sizes = [t["points"].shape[0] for t in tabs]
+    starts = [sum(sizes[:i]) for i in range(len(sizes))]
+    out = {
+        "objs": tuple(objs),
+        "sizes": sizes,
+        "starts": starts,
+        "points": torch.cat([t["points"] for t in tabs]),
+        "normals": torch.cat([t["normals"] for t in tabs]),
+        "frames": torch.cat([t["frames"] for t in tabs]),
+        "global_index": torch.cat([t["global_index"] for t in tabs]),
+        "object_of": torch.cat(
+            [torch.full((n,), i, dtype=torch.long) for i, n in enumerate(sizes)]
+        ),
+        "snapper": _MultiSnapper([t["snapper"] for t in tabs], starts),
+        "by_dtype": {},
+    }
+    cache[key] = out
+    return out
+
+
+_IA = (0, 0, 0, 1, 1, 2)
+_IB = (0, 1, 2, 1, 2, 2)
+
+
+def _gram_consts(tab: dict[str, Any], dtype: torch.dtype, device: Any) -> tuple[torch.Tensor, ...]:
+    """Constants of every region sample's wrench basis in the object frame,
+    ``G_s = [F_s; [q_s]x F_s] (6, 3)``: ``Kq (6, R, 36)`` with ``Kq[t, s, 6i+j] = G_s[i, a_t]
+    G_s[j, b_t]`` (so ``M6 = Kq . vec(W')``) and ``Gc (3, R, 6) = G_s^T``."""
+    key = ("gram", dtype, str(device))
+    if key not in tab["by_dtype"]:
+        F = tab["frames"]  # float64, CPU
+        G = torch.cat((F, geo.skew(tab["points"]) @ F), -2)  # (R, 6, 3)
+        Ga, Gb = G[:, :, list(_IA)], G[:, :, list(_IB)]  # (R, 6, 6)
+        Kq = (Ga[:, :, None, :] * Gb[:, None, :, :]).reshape(G.shape[0], 36, 6).permute(2, 0, 1)
+        tab["by_dtype"][key] = (
+            Kq.contiguous().to(dtype=dtype, device=device),
+            G.permute(2, 0, 1).contiguous().to(dtype=dtype, device=device),
+        )
+    return tab["by_dtype"][key]
+
+
+def _cost_table(
+    tab: dict[str, Any],
+    T: torch.Tensor,
+    w: torch.Tensor,
+    weight: torch.Tensor,
+    edges: torch.Tensor,
+    nb: int,
+) -> torch.Tensor:
+    """The CPFGrasp QP cost of every region sample of every object under each of its own pose
+    hypotheses: ``(*batch, R_total)``.
+
+    In the object frame a sample's wrench basis ``G_s`` is a constant, and the hypothesis only
+    moves the measurement: with ``A = wrench_adjoint(T_ee_obj)`` the QP's Gram matrices are
+    ``M = G_s^T (A^T W A) G_s`` and ``c = G_s^T A^T W w``, so every (hypothesis, sample) pair
+    costs two small matrix products and the closed-form cone selection
+    (:func:`~scope_torch.nnls.cone_nnls_gram`).
+    """
+    batch = T.shape[:nb]
+    H = math.prod(batch)
+    Kq, Gc = _gram_consts(tab, T.dtype, T.device)
+    Xs, c0s, blocks = [], [], []
+    for o, (st, sz) in enumerate(zip(tab["starts"], tab["sizes"], strict=True)):  # objects
+        A = geo.wrench_adjoint(T.select(nb, o).reshape(H, 4, 4))  # (H, 6, 6)
+        Wt = weight.select(nb, o).reshape(H, *weight.shape[nb + 1 :])
+        wo = w.select(nb, o).reshape(H, 6)
+        if Wt.dim() == 2:  # diagonal
+            WA = Wt[:, :, None] * A
+            Ww = Wt * wo
+        else:
+            WA = Wt @ A
+            Ww = (Wt @ wo[:, :, None])[:, :, 0]
+        Wp = A.transpose(-1, -2) @ WA  # (H, 6, 6)
+        v = (A.transpose(-1, -2) @ Ww[:, :, None])[:, :, 0]  # (H, 6)
+        M6 = torch.einsum("tsk,hk->ths", Kq[:, st : st + sz], Wp.reshape(H, 36))
+        cc = torch.einsum("asi,hi->ahs", Gc[:, st : st + sz], v)
+        Xs.append(torch.cat((M6, cc), 0).reshape(9, H * sz))
+        c0s.append((wo * Ww).sum(-1)[:, None].expand(H, sz).reshape(-1))
+        blocks.append(sz)
+    _, _, cost = cone_nnls_gram(torch.cat(Xs, 1), torch.cat(c0s), edges)
+    parts = cost.split([H * sz for sz in blocks])
+    return torch.cat([p.reshape(H, sz) for p, sz in zip(parts, blocks, strict=True)], 1).reshape(
+        *batch, -1
+    )
+
+
+#: ``CPFConfig.evaluate="auto"`` scores the whole region once per run (a cost table) when the
+#: region has at most this many samples per particle-step of the filter; else per particle.
+TABLE_RATIO = 4.0
+
+
 class CPFGrasp:
     """The paper's CPFGrasp: contact localisation on a grasped object of known pose.
 
-    ``run`` filters any leading batch of pose hypotheses ``T_ee_obj (..., 4, 4)`` in one call.
+    ``run`` filters any leading batch of pose hypotheses ``T_ee_obj (..., 4, 4)`` in one call;
+    ``run_many`` filters several objects (e.g. SCOPE's poker and tool) in lock-step, so that
+    each filter step costs one set of tensor ops for all of them.
+
+    **Cost tables.** A particle's QP cost depends only on its surface sample and the pose
+    hypothesis, and particles only ever sit on surface samples. With ``CPFConfig.evaluate``
+    "table" (or "auto" for regions of at most ``TABLE_RATIO * n_particles * n_steps``
+    samples) the QP is solved once for every sample of the region under every hypothesis, and
+    the filter steps look costs up instead of solving: the same filter, far fewer (and larger)
+    NNLS calls. The final particles' QPs are solved again, so the belief's costs, forces and
+    weights are exactly those of per-particle evaluation.
     """
 
     def __init__(self, config: CPFConfig | None = None) -> None:
@@ -356,90 +540,229 @@ class CPFGrasp:
         Returns:
             A :class:`ContactBelief` with batch shape ``(*B, *H)``.
         """
+        return self.run_many(
+            [measurement],
+            objs=[obj],
+            T_ee_obj=[T_ee_obj],
+            generator=generator,
+            draws=None if draws is None else [draws],
+            check=check,
+        )[0]
+
+    def run_many(
+        self,
+        measurements: list[ArmMeasurement],
+        objs: list[Any] | None = None,
+        T_ee_obj: list[torch.Tensor | None] | None = None,
+        generator: torch.Generator | None = None,
+        draws: list[CPFDraws] | None = None,
+        check: bool = True,
+    ) -> list[ContactBelief]:
+        """Run one CPFGrasp per measurement, in lock-step: the same beliefs as calling
+        :meth:`run` on each in turn with the same generator (draws are made in that order).
+
+        All hypothesis batches must have the same shape (else the runs are made one by one).
+        """
         c = self.config
-        if not isinstance(measurement, ArmMeasurement):
-            raise TypeError(
-                f"measurement must be an ArmMeasurement, got {type(measurement).__name__}"
-            )
-        obj = measurement.object if obj is None else obj
-        dtype, device = measurement.wrench.dtype, measurement.wrench.device
-        mb = tuple(measurement.batch_shape)
-        if T_ee_obj is None:
-            T_ee_obj = torch.as_tensor(obj.T_ee_obj_nominal, dtype=dtype, device=device)
-            T_ee_obj = T_ee_obj.expand(*mb, 4, 4)
-        T_ee_obj = T_ee_obj.to(dtype=dtype, device=device)
-        if check:
-            geo.check_transform(T_ee_obj, "T_ee_obj")
-            if tuple(T_ee_obj.shape[: len(mb)]) != mb:
-                raise ValueError(
-                    f"T_ee_obj must have shape (*B, *H, 4, 4) with B = the measurement's batch "
-                    f"shape {mb}; got {tuple(T_ee_obj.shape)}"
-                )
-            check_covariance(measurement.wrench_cov, "measurement.wrench_cov")
-            self._check_contact(measurement)
-        batch = tuple(T_ee_obj.shape[:-2])
-        extra = len(batch) - len(mb)
-        w = measurement.wrench.reshape(*mb, *([1] * extra), 6)
-        weight = measurement_weight(measurement.wrench_cov)
-        weight = weight.reshape(*mb, *([1] * extra), *weight.shape[len(mb) :])
-
-        tab = surface_tables(obj, c.use_contact_region)
-        pts, nrm, frames, gidx = _tables_as(tab, dtype, device)
-        snapper: SurfaceSnapper = tab["snapper"]
-        n_region = pts.shape[0]
-        edges = friction_cone_edges(c.mu, c.n_edges, dtype=dtype, device=device)
+        n = len(measurements)
+        if n == 0:
+            return []
+        objs = [None] * n if objs is None else list(objs)
+        Ts = [None] * n if T_ee_obj is None else list(T_ee_obj)
+        if len(objs) != n or len(Ts) != n or (draws is not None and len(draws) != n):
+            raise ValueError("run_many needs one obj, T_ee_obj and draws entry per measurement")
+        parts = []
+        for m, obj, T in zip(measurements, objs, Ts, strict=True):
+            if not isinstance(m, ArmMeasurement):
+                raise TypeError(f"measurement must be an ArmMeasurement, got {type(m).__name__}")
+            obj = m.object if obj is None else obj
+            dtype, device = m.wrench.dtype, m.wrench.device
+            mb = tuple(m.batch_shape)
+            if T is None:
+                T = torch.as_tensor(obj.T_ee_obj_nominal, dtype=dtype, device=device)
+                T = T.expand(*mb, 4, 4)
+            T = T.to(dtype=dtype, device=device)
+            if check:
+                geo.check_transform(T, "T_ee_obj")
+                if tuple(T.shape[: len(mb)]) != mb:
+                    raise ValueError(
+                        f"T_ee_obj must have shape (*B, *H, 4, 4) with B = the measurement's "
+                        f"batch shape {mb}; got {tuple(T.shape)}"
+                    )
+                check_covariance(m.wrench_cov, "measurement.wrench_cov")
+                self._check_contact(m)
+            parts.append({"m": m, "obj": obj, "T": T, "batch": tuple(T.shape[:-2])})
+        batch = parts[0]["batch"]
+        same = all(
+            p["batch"] == batch
+            and p["T"].dtype == parts[0]["T"].dtype
+            and p["T"].device == parts[0]["T"].device
+            for p in parts
+        )
         if draws is None:
-            draws = self.draw(batch, generator, dtype, device)
-        elif tuple(draws.init.shape) != (*batch, c.n_particles):
-            raise ValueError(
-                f"draws were made for batch {tuple(draws.init.shape[:-1])}, run has {batch}"
-            )
+            draws = [self.draw(p["batch"], generator, p["T"].dtype, p["T"].device) for p in parts]
+        for p, d in zip(parts, draws, strict=True):
+            if tuple(d.init.shape) != (*p["batch"], c.n_particles):
+                raise ValueError(
+                    f"draws were made for batch {tuple(d.init.shape[:-1])}, run has {p['batch']}"
+                )
+        if not same:
+            return [self._filter([p], [d])[0] for p, d in zip(parts, draws, strict=True)]
+        return self._filter(parts, draws)
 
-        R_eo = T_ee_obj[..., None, :3, :3]  # (..., 1, 3, 3)
-        p_eo = T_ee_obj[..., None, :3, 3]
+    def _use_table(self, sizes: list[int]) -> bool:
+        c = self.config
+        if c.evaluate == "table":
+            return True
+        if c.evaluate == "particles":
+            return False
+        return max(sizes) <= TABLE_RATIO * c.n_particles * c.n_steps
+
+    def _filter(self, parts: list[dict[str, Any]], draws: list[CPFDraws]) -> list[ContactBelief]:
+        """The filter for objects ``parts`` (same hypothesis batch) in lock-step. Tensors carry
+        an object axis just before the particle axis: ``(*batch, n_obj, N, ...)``."""
+        c = self.config
+        n_obj = len(parts)
+        batch = parts[0]["batch"]
+        nb = len(batch)
+        T0 = parts[0]["T"]
+        dtype, device = T0.dtype, T0.device
+        tab = _lockstep_tables([p["obj"] for p in parts], c.use_contact_region)
+        pts, _, frames, gidx = _tables_as(tab, dtype, device)
+        snapper: _MultiSnapper = tab["snapper"]
+        sizes, starts = tab["sizes"], tab["starts"]
+        edges = friction_cone_edges(c.mu, c.n_edges, dtype=dtype, device=device)
+
+        # per-object measurement tensors stacked on the object axis: (*batch, n_obj, ...)
+        ws, weights, T_wes = [], [], []
+        full = False
+        for p in parts:
+            m = p["m"]
+            mb = tuple(m.batch_shape)
+            extra = nb - len(mb)
+            ws.append(m.wrench.reshape(*mb, *([1] * extra), 6).expand(*batch, 6))
+            wt = measurement_weight(m.wrench_cov)
+            full = full or wt.dim() > m.wrench.dim()
+            weights.append((wt, mb, extra))
+            T_wes.append(m.T_world_ee.reshape(*mb, *([1] * extra), 4, 4).expand(*batch, 4, 4))
+        wts = []
+        for wt, mb, extra in weights:
+            if full and wt.dim() == len(mb) + 1:
+                wt = torch.diag_embed(wt)
+            tail = wt.shape[len(mb) :]
+            wts.append(wt.reshape(*mb, *([1] * extra), *tail).expand(*batch, *tail))
+        w = torch.stack(ws, nb).to(dtype)  # (*batch, n_obj, 6)
+        weight = torch.stack(wts, nb).to(dtype)  # (*batch, n_obj, 6[, 6])
+        T = torch.stack([p["T"] for p in parts], nb)  # (*batch, n_obj, 4, 4)
+        T_we = torch.stack(T_wes, nb).to(dtype)
+        R_eo = T[..., None, :3, :3]  # (*batch, n_obj, 1, 3, 3)
+        p_eo = T[..., None, :3, 3]
         w_p = w[..., None, :]
-        weight_p = weight.unsqueeze(len(batch))
+        weight_p = weight.unsqueeze(nb + 1)
+        init = torch.stack([d.init for d in draws], nb)  # (*batch, n_obj, N)
+        motion = torch.stack([d.motion for d in draws], nb + 1)  # (S, *batch, n_obj, N, 3)
+        res_u = torch.stack([d.resample for d in draws], nb + 1)  # (S, *batch, n_obj)
+
+        use_table = self._use_table(sizes)
+        table = None
+        if use_table or c.init == "scored":
+            table = _cost_table(tab, T, w, weight, edges, nb)  # (*batch, R_total)
         if c.init == "scored":
-            # score every region sample once and draw the initial particles from that exact
-            # discrete posterior (low-variance resampling with the draw's first offset)
-            R_all = R_eo @ frames
-            r_all = (R_eo @ pts[..., None])[..., 0] + p_eo
-            _, _, cost_all = grasp_wrench_fit(R_all, r_all, w_p, weight_p, edges)
-            u0 = draws.init[..., 0]
-            idx = low_variance_resample(c.spread * cost_all / c.qp_scale, c.n_particles, u=u0)
+            idx = torch.stack(
+                [
+                    low_variance_resample(
+                        c.spread * table[..., st : st + sz] / c.qp_scale,
+                        c.n_particles,
+                        u=init[..., o, 0],
+                    )
+                    + st
+                    for o, (st, sz) in enumerate(zip(starts, sizes, strict=True))
+                ],
+                nb,
+            )
         else:
-            idx = (draws.init * n_region).long().clamp_(max=n_region - 1)
-        log_w = torch.zeros(*batch, c.n_particles, dtype=dtype, device=device)
+            size_t = torch.tensor(sizes, device=device)[:, None]
+            start_t = torch.tensor(starts, device=device)[:, None]
+            idx = torch.minimum((init * size_t).long(), size_t - 1) + start_t
+        flat = (*batch, n_obj * c.n_particles)
+        shape = (*batch, n_obj, c.n_particles)
         history: list[dict[str, torch.Tensor]] | None = [] if c.record_history else None
-        for step in range(c.n_steps):
-            if step > 0:
-                pick = low_variance_resample(log_w, u=draws.resample[step])
-                idx = torch.gather(idx, -1, pick)
-            if c.step_size > 0:
-                x = pts[idx] + (2.0 * draws.motion[step] - 1.0) * c.step_size
-                idx = snapper.snap(x)
+        if table is not None and use_table:
+            logit_table = c.spread * table / c.qp_scale  # the same formula as below
+        offsets = (2.0 * motion - 1.0) * c.step_size
+        k_pos = torch.arange(c.n_particles, dtype=dtype, device=device)
+        log_w = torch.zeros(shape, dtype=dtype, device=device)
+
+        def fit(idx: torch.Tensor):
             R_c = R_eo @ frames[idx]
             r_e = (R_eo @ pts[idx][..., None])[..., 0] + p_eo
             alpha, f_c, cost = grasp_wrench_fit(R_c, r_e, w_p, weight_p, edges)
-            log_w = normalize_log_weights(c.spread * cost / c.qp_scale)
+            return R_c, r_e, f_c, cost
+
+        # The loop is the hot path (n_steps sequential steps): a few tensor ops per step for
+        # every particle of every hypothesis of every object; low-variance resampling and the
+        # normalisation are written inline (the weights are finite here: the QP costs are).
+        for step in range(c.n_steps):
+            if step > 0:
+                cdf = log_w.exp().cumsum(-1)
+                cdf = cdf / cdf[..., -1:]
+                pos = (res_u[step][..., None] + k_pos) / c.n_particles
+                pick = torch.searchsorted(cdf, pos, right=True).clamp_(max=c.n_particles - 1)
+                idx = torch.gather(idx, -1, pick)
+            if c.step_size > 0:
+                idx = snapper.snap(pts[idx] + offsets[step])
+            last = step == c.n_steps - 1
+            if table is not None and use_table and not last:
+                logit = torch.gather(logit_table, -1, idx.reshape(flat)).reshape(shape)
+                r_e = None
+            else:  # per-particle QPs (and always the last step: exact outputs)
+                R_c, r_e, f_c, cost = fit(idx)
+                logit = c.spread * cost / c.qp_scale
+            logit = logit - logit.amax(-1, keepdim=True)
+            log_w = logit - logit.logsumexp(-1, keepdim=True)
             if history is not None:
+                if r_e is None:
+                    r_e = (R_eo @ pts[idx][..., None])[..., 0] + p_eo
+                    cost = table.gather(-1, idx.reshape(flat)).reshape(shape)
                 history.append(
                     {"indices": gidx[idx], "points_ee": r_e, "log_weights": log_w, "costs": cost}
                 )
-        T_we = measurement.T_world_ee.reshape(*mb, *([1] * extra), 4, 4)[..., None, :, :]
         f_e = (R_c @ f_c[..., None])[..., 0]
-        return ContactBelief(
-            indices=gidx[idx],
-            points_obj=pts[idx],
-            points_ee=r_e,
-            points_world=(T_we[..., :3, :3] @ r_e[..., None])[..., 0] + T_we[..., :3, 3],
-            forces_contact=f_c,
-            forces_ee=f_e,
-            forces_world=(T_we[..., :3, :3] @ f_e[..., None])[..., 0],
-            costs=cost,
-            log_weights=log_w,
-            history=history,
-        )
+        T_w = T_we[..., None, :, :]
+        p_w = (T_w[..., :3, :3] @ r_e[..., None])[..., 0] + T_w[..., :3, 3]
+        f_w = (T_w[..., :3, :3] @ f_e[..., None])[..., 0]
+        out = []
+        for o in range(n_obj):
+
+            def sel(t: torch.Tensor, o: int = o) -> torch.Tensor:
+                return t.select(nb, o)
+
+            hist_o = None
+            if history is not None:
+                hist_o = [
+                    {
+                        "indices": sel(h["indices"]),
+                        "points_ee": sel(h["points_ee"]),
+                        "log_weights": sel(h["log_weights"]),
+                        "costs": sel(h["costs"]),
+                    }
+                    for h in history
+                ]
+            out.append(
+                ContactBelief(
+                    indices=sel(gidx[idx]),
+                    points_obj=sel(pts[idx]),
+                    points_ee=sel(r_e),
+                    points_world=sel(p_w),
+                    forces_contact=sel(f_c),
+                    forces_ee=sel(f_e),
+                    forces_world=sel(f_w),
+                    costs=sel(cost),
+                    log_weights=sel(log_w),
+                    history=hist_o,
+                )
+            )
+        return out
 
     def _check_contact(self, m: ArmMeasurement) -> None:
         var = torch.diagonal(m.wrench_cov, dim1=-2, dim2=-1)[..., :3]

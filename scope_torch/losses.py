@@ -13,6 +13,7 @@ from typing import Any
 import torch
 
 __all__ = [
+    "all_pairs",
     "contact_consistency",
     "force_alignment",
     "penetration_count",
@@ -56,6 +57,28 @@ def force_alignment(
 ) -> torch.Tensor:
     """L_F = sum_{p, t} p_S t_S ||-p_F - t_F||: world-frame contact forces ``(..., N, 3)``; N."""
     return _pairwise_weighted_norm(forces_poker, weights_poker, -forces_tool, weights_tool)
+
+
+def all_pairs(a: torch.Tensor, wa: torch.Tensor, b: torch.Tensor, wb: torch.Tensor) -> torch.Tensor:
+    """L_C (or L_F) of every pair of hypotheses at once: ``a (..., Na, N, 3)`` with weights
+    ``wa (..., Na, N)`` against ``b (..., Nb, M, 3)``, ``wb (..., Nb, M)`` -> ``(..., Na, Nb)``,
+    ``out[i, j] = sum_{p, t} wa[i, p] wb[j, t] ||a[i, p] - b[j, t]||``.
+
+    The same numbers as broadcasting :func:`contact_consistency` over ``(..., Na, 1, N)`` and
+    ``(..., 1, Nb, M)``, from one ``torch.cdist`` (exact differences, not the matrix-product
+    shortcut) and two weighted sums: what SCOPE scores its N_opp^2 pairs with. For the force
+    loss pass ``-forces_tool`` as ``b``. Its gradient at coincident points is not defined; the
+    differentiable losses above are the ones to refine with.
+    """
+    *batch, na, n, _ = a.shape
+    nb, m = b.shape[-3], b.shape[-2]
+    D = torch.cdist(
+        a.reshape(*batch, na * n, 3),
+        b.reshape(*batch, nb * m, 3),
+        compute_mode="donot_use_mm_for_euclid_dist",
+    )  # (..., Na N, Nb M)
+    t = (wa.reshape(*batch, na, n, 1) * D.reshape(*batch, na, n, nb * m)).sum(-2)
+    return (t * wb.reshape(*batch, 1, nb * m)).reshape(*batch, na, nb, m).sum(-1)
 
 
 def penetration_count(sdf_values: torch.Tensor) -> torch.Tensor:

@@ -59,6 +59,7 @@ __all__ = [
     "contact_wrench_basis",
     "friction_cone_edges",
     "nnls",
+    "cone_nnls_gram",
 ]
 
 # Problems per chunk in the structure-of-arrays kernels: large enough to amortise the per-op
@@ -942,6 +943,39 @@ def _cone_chunk_soa(
         return (g * Wr.unsqueeze(1)).sum(0)
 
     return _cone_solve_refined(X, K, Eb, residual, gradc, wt, wr, certify)
+
+
+def cone_nnls_gram(X: Tensor, c0: Tensor, E: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The friction-cone NNLS from its Gram (normal-equation) form, for cost tables.
+
+    Args:
+        X: ``(9, b)`` per problem ``[m00 m01 m02 m11 m12 m22 c0 c1 c2]`` with ``M = G^T W G``
+            and ``c = G^T W w`` (structure-of-arrays layout, as the kernel works).
+        c0: ``(b,)`` ``w^T W w``.
+        E: ``(3, N_f)`` a shared cone (as in :func:`cone_nnls`).
+
+    Returns ``(alpha (N_f, b), force (3, b), cost (b,))``, ``cost = c0 - 2 c^T f + f^T M f``.
+    Same closed-form selection as :func:`cone_nnls`, but no
+    refinement step on the true residual and no certificate: use it where ``M`` is well
+    conditioned and a cost error of ~eps * c0 is harmless (CPFGrasp scoring every surface
+    sample; its final particles are re-solved by :func:`cone_nnls_from_frame`). No autograd
+    guarantees beyond those of the selected candidate's closed form.
+    """
+    K = _shared_cone_consts(E, False)
+    b = X.shape[1]
+    step = _cone_chunk(X.dtype)
+    N = E.shape[-1]
+    alpha = torch.empty(N, b, dtype=X.dtype, device=X.device)
+    for s in range(0, b, step):  # chunks keep the working set near the cache
+        e = min(b, s + step)
+        alpha[:, s:e] = _cone_kernel(X[:, s:e], K, None)[0]
+    alpha.clamp_min_(0.0)  # (Cramer's rule in the fan can round a zero to -eps)
+    f0, f1, f2 = force = K["E"] @ alpha
+    m00, m01, m02, m11, m12, m22, c_0, c_1, c_2 = X
+    fMf = m00 * f0 * f0 + m11 * f1 * f1 + m22 * f2 * f2
+    fMf += 2.0 * (m01 * f0 * f1 + m02 * f0 * f2 + m12 * f1 * f2)
+    cost = (c0 - 2.0 * (c_0 * f0 + c_1 * f1 + c_2 * f2) + fMf).clamp_min_(0.0)
+    return alpha, force, cost
 
 
 def _prep_edges(E: Tensor, ref: Tensor, ref_name: str) -> Tensor:

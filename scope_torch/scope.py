@@ -4,7 +4,7 @@ Per iteration (the paper's SCOPE algorithm), batched end to end:
 
 1. the pose noise model moves every pose particle ``[x, z, theta]_E`` of both objects
    (uniform, +-2.5 mm and +-2.5 deg by default; moves that break grasp validity are undone);
-2. CPFGrasp runs for every pose particle of each object in one batched call;
+2. CPFGrasp runs for every pose particle of both objects in one batched, lock-step call;
 3. all ``N_opp^2`` (poker, tool) pose pairs are scored with
    ``S_OPP = eta_P L_P + eta_C L_C + eta_F L_F`` (see :mod:`scope_torch.losses`);
 4. the best ``N_opp`` pairs are kept, their likelihoods ``exp(spread * S_OPP)`` renormalised,
@@ -28,13 +28,7 @@ from . import geometry as geo
 from .cpf import ContactBelief, CPFConfig, CPFGrasp
 from .events import ContactEvent, check_covariance
 from .grasp import grasp_valid
-from .losses import (
-    LOSS_NAMES,
-    contact_consistency,
-    force_alignment,
-    penetration_loss,
-    scope_score,
-)
+from .losses import LOSS_NAMES, all_pairs, penetration_count, scope_score
 from .resample import low_variance_resample, normalize_log_weights
 
 __all__ = ["ScopeConfig", "Scope", "ScopeResult", "PoseBelief", "se2_weighted_mean", "best_pairs"]
@@ -74,6 +68,9 @@ class ScopeConfig:
             poker's tip; the whole tool).
         cpf_init: CPFGrasp's particle initialisation, "uniform" (the paper) or "scored" (see
             :class:`~scope_torch.cpf.CPFConfig`).
+        cpf_evaluate: how CPFGrasp computes particle costs, "auto" (default), "table" or
+            "particles" (:class:`~scope_torch.cpf.CPFConfig`): the same filter either way; the
+            cost tables make a trial several times faster.
         num_threads: torch intra-op threads on the CPU during a run, restored afterwards
             (default 1: SCOPE's tensors are small, and on a 2-core machine under load torch's
             intra-op threading made a trial ~10x slower, measured); None keeps torch's setting.
@@ -111,11 +108,20 @@ class ScopeConfig:
     penetration_points: int | None = None
     use_contact_region: bool = True
     cpf_init: str = "uniform"
+    cpf_evaluate: str = "auto"
     refine: Any = None
     num_threads: int | None = 1
     eta_prior: float = 0.0
 
     def __post_init__(self) -> None:
+        for name, allowed in (
+            ("cpf_init", ("uniform", "scored")),
+            ("cpf_evaluate", ("auto", "table", "particles")),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"ScopeConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}"
+                )
         if self.refine is not None:
             from .refine import RefineConfig
 
@@ -155,6 +161,7 @@ class ScopeConfig:
             qp_scale=self.qp_scale,
             use_contact_region=self.use_contact_region,
             init=self.cpf_init,
+            evaluate=self.cpf_evaluate,
         )
 
 
@@ -392,21 +399,11 @@ class Scope:
         """All three losses for every (poker i, tool j) pair: each (*B, N_opp, N_opp)."""
         c = self.config
         out: dict[str, torch.Tensor | None] = {}
-        wp, wt = bel_p.weights[..., :, None, :], bel_t.weights[..., None, :, :]
-        if "contact" in c.losses:
-            out["contact"] = contact_consistency(
-                bel_p.points_world[..., :, None, :, :],
-                wp,
-                bel_t.points_world[..., None, :, :, :],
-                wt,
-            )
-        if "force" in c.losses:
-            out["force"] = force_alignment(
-                bel_p.forces_world[..., :, None, :, :],
-                wp,
-                bel_t.forces_world[..., None, :, :, :],
-                wt,
-            )
+        wp, wt = bel_p.weights, bel_t.weights
+        if "contact" in c.losses:  # contact_consistency for every pair
+            out["contact"] = all_pairs(bel_p.points_world, wp, bel_t.points_world, wt)
+        if "force" in c.losses:  # force_alignment for every pair
+            out["force"] = all_pairs(bel_p.forces_world, wp, -bel_t.forces_world, wt)
         if "penetration" in c.losses:
             B = len(event.batch_shape)
             T_wp = event.poker.T_world_ee.reshape(*event.batch_shape, 1, 4, 4) @ T_p
@@ -414,9 +411,8 @@ class Scope:
             # poker surface points in the tool's frame, for every pair: (*B, Np, Nt, M, 3)
             T_rel = geo.invert(T_wt)[..., None, :, :, :] @ T_wp[..., :, None, :, :]
             del B
-            pts = geo.transform_points(T_rel, pen_pts)
-            d, _ = event.tool.object.sdf(pts)
-            out["penetration"] = penetration_loss(d, c.eps_pp)
+            n_pp = _penetration_counter(pen_pts).count(T_rel, event.tool.object)
+            out["penetration"] = (n_pp - c.eps_pp).clamp(min=0)  # penetration_loss of N_PP
         return out
 
     def _run(self, event: ContactEvent, gen: torch.Generator, init: Any) -> ScopeResult:
@@ -450,11 +446,19 @@ class Scope:
                 ok = self._valid(k, getattr(event, k), moved)
                 xzt[k] = torch.where(ok[..., None], moved, xzt[k])
             T = {k: geo.se2_to_matrix(xzt[k]) @ nominal[k] for k in OBJECTS}
-            # 2. CPFGrasp for every pose particle of each object, one call per object
-            bel = {
-                k: self.cpf.run(getattr(event, k), T_ee_obj=T[k], generator=gen, check=False)
-                for k in OBJECTS
-            }
+            # 2. CPFGrasp for every pose particle of both objects, in lock-step in one call
+            bel = dict(
+                zip(
+                    OBJECTS,
+                    self.cpf.run_many(
+                        [getattr(event, k) for k in OBJECTS],
+                        T_ee_obj=[T[k] for k in OBJECTS],
+                        generator=gen,
+                        check=False,
+                    ),
+                    strict=True,
+                )
+            )
             # 3. score all N_opp^2 pairs
             L = self._pair_losses(event, T["poker"], T["tool"], bel["poker"], bel["tool"], pen_pts)
             S = scope_score(
@@ -539,6 +543,86 @@ class Scope:
             config=c,
             elapsed_s=time.perf_counter() - t0,
         )
+
+
+class _PenetrationCounter:
+    """N_PP for many rigid placements of one point set, without querying far points.
+
+    The points are grouped into cells of ``cell`` metres, each with a bounding sphere. For
+    placements ``T_rel (..., 4, 4)`` (points into the tool's frame), a cluster is tested only
+    if its sphere comes within one SDF grid cell of the tool mesh's bounding box; only its
+    points there are looked up. A point farther than one grid cell outside the box sits in a
+    cell whose eight nodes are all outside the mesh, where the trilinear SDF is positive, so
+    the count of negative values equals that of a query of every point (tested).
+    """
+
+    def __init__(self, pts: torch.Tensor, cell: float = 0.01) -> None:
+        self.points = pts
+        key = torch.floor((pts - pts.amin(0)) / cell).long()
+        _, cid = torch.unique(key, dim=0, return_inverse=True)
+        n_c = int(cid.max()) + 1
+        order = torch.argsort(cid, stable=True)
+        counts = torch.bincount(cid, minlength=n_c)
+        p_max = int(counts.max())
+        slot = torch.arange(pts.shape[0]) - torch.repeat_interleave(
+            torch.cumsum(counts, 0) - counts, counts
+        )
+        members = torch.zeros(n_c, p_max, dtype=torch.long)
+        mask = torch.zeros(n_c, p_max, dtype=torch.bool)
+        members[cid[order], slot] = order
+        mask[cid[order], slot] = True
+        self.members, self.mask = members, mask
+        centre = torch.zeros(n_c, 3, dtype=pts.dtype).index_add_(0, cid, pts) / counts[:, None]
+        self.centres = centre
+        self.radii = torch.zeros(n_c, dtype=pts.dtype).scatter_reduce_(
+            0, cid, (pts - centre[cid]).norm(dim=-1), reduce="amax"
+        )
+
+    def count(self, T_rel: torch.Tensor, tool: Any) -> torch.Tensor:
+        """``(...)`` number of points inside ``tool`` for every placement ``T_rel (..., 4, 4)``."""
+        bounds = getattr(tool, "bounds", None)
+        res = getattr(tool, "resolution", None)
+        pts = self.points.to(T_rel)
+        if bounds is None or res is None:  # a user SDF without bounds: query everything
+            d, _ = tool.sdf(geo.transform_points(T_rel, pts), compute_grad=False)
+            return penetration_count(d)
+        b = torch.as_tensor(bounds).to(T_rel)
+        pad = 1.001 * float(res)
+        lo, hi = b[0] - pad, b[1] + pad
+        batch = T_rel.shape[:-2]
+        c = geo.transform_points(T_rel, self.centres.to(T_rel))  # (..., C, 3)
+        gap = (lo - c).clamp(min=0) + (c - hi).clamp(min=0)
+        near = gap.square().sum(-1) <= self.radii.to(T_rel).square()  # (..., C)
+        n_pp = torch.zeros(batch, dtype=T_rel.dtype, device=T_rel.device)
+        hit = near.reshape(-1, near.shape[-1]).nonzero()  # (K, 2): placement, cluster
+        if hit.shape[0] == 0:
+            return n_pp
+        Tf = T_rel.reshape(-1, 4, 4)[hit[:, 0]]  # (K, 4, 4)
+        members = self.members.to(T_rel.device)[hit[:, 1]]  # (K, P)
+        valid = self.mask.to(T_rel.device)[hit[:, 1]]
+        q = geo.transform_points(Tf, pts[members])  # (K, P, 3)
+        inside_box = valid & ((q >= lo) & (q <= hi)).all(-1)
+        k_idx, p_idx = inside_box.nonzero(as_tuple=True)
+        if k_idx.numel() == 0:
+            return n_pp
+        d, _ = tool.sdf(q[k_idx, p_idx], compute_grad=False)
+        neg = (d < 0).to(T_rel.dtype)
+        return n_pp.reshape(-1).index_add_(0, hit[k_idx, 0], neg).reshape(batch)
+
+
+_COUNTERS: dict[tuple, _PenetrationCounter] = {}
+
+
+def _penetration_counter(pts: torch.Tensor) -> _PenetrationCounter:
+    """A cached counter for one penetration point set (keyed by its content)."""
+    p = pts.detach().to("cpu", torch.float64)
+    key = (tuple(p.shape), hash(p.numpy().tobytes()))
+    hit = _COUNTERS.get(key)
+    if hit is None or not torch.equal(hit.points, p):
+        if len(_COUNTERS) > 16:
+            _COUNTERS.clear()
+        hit = _COUNTERS[key] = _PenetrationCounter(p)
+    return hit
 
 
 def _log_evidence(b: ContactBelief, c: ScopeConfig) -> torch.Tensor:

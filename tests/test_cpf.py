@@ -187,3 +187,92 @@ def test_measurement_refuses_a_non_rigid_hand_pose(hex_key):
     bad[:3, :3] *= 1.1  # a scaled rotation block: not a pose
     with pytest.raises(ValueError, match="T_world_ee is not a rigid transform"):
         ArmMeasurement(bad, m.wrench, m.wrench_cov, hex_key)
+
+
+# ------------------------------------------------------------------ cost tables and lock-step
+def _hypotheses(n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    xzt = (2 * torch.rand(n, 3, generator=g, dtype=D) - 1) * torch.tensor(
+        [0.01, 0.01, 0.3], dtype=D
+    )
+    return geo.se2_to_matrix(xzt)
+
+
+@pytest.mark.parametrize("init", ["uniform", "scored"])
+def test_cost_table_mode_equals_per_particle_mode(hex_key, init):
+    """The table only changes how costs are computed: same particles, same outputs."""
+    m, _, _ = make_measurement(hex_key, 300, var=ATI * 4)
+    T = _hypotheses(6)
+    out = {}
+    for mode in ("table", "particles"):
+        cfg = CPFConfig(n_particles=30, n_steps=8, evaluate=mode, init=init)
+        out[mode] = CPFGrasp(cfg).run(m, T_ee_obj=T, generator=torch.Generator().manual_seed(3))
+    a, b = out["table"], out["particles"]
+    assert torch.equal(a.indices, b.indices)
+    torch.testing.assert_close(a.costs, b.costs, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(a.log_weights, b.log_weights, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(a.forces_world, b.forces_world, rtol=1e-12, atol=1e-12)
+
+
+def test_cost_table_matches_the_exact_fit_for_every_sample(hex_key):
+    """_cost_table (object-frame Gram form) against cone_nnls_from_frame, sample by sample,
+    with a diagonal and with a full (correlated) noise covariance."""
+    from scope_torch.cpf import _cost_table, _lockstep_tables
+
+    tab = _lockstep_tables([hex_key], False)
+    pts, frames = tab["points"], tab["frames"]
+    T = _hypotheses(4, seed=1)
+    m, _, _ = make_measurement(hex_key, 120)
+    edges = friction_cone_edges(0.8, 8, dtype=D)
+    A = torch.randn(6, 6, dtype=D, generator=torch.Generator().manual_seed(0))
+    full = torch.diag(1.0 / ATI) + 0.2 * (A @ A.T) * (1.0 / ATI).sqrt().outer((1.0 / ATI).sqrt())
+    full = 0.5 * (full + full.T)
+    for weight in (1.0 / ATI, full):
+        wt = weight.expand(4, 1, *weight.shape)
+        table = _cost_table(tab, T[:, None], m.wrench.expand(4, 1, 6), wt, edges, 1)
+        R = T[:, None, :3, :3] @ frames
+        r = (T[:, None, :3, :3] @ pts[..., None])[..., 0] + T[:, None, :3, 3]
+        _, _, ref = grasp_wrench_fit(R, r, m.wrench, weight, edges)
+        torch.testing.assert_close(table, ref, rtol=1e-9, atol=1e-9)
+
+
+def test_run_many_equals_runs_one_after_another(hex_key):
+    poker = load_object("poker")
+    m1, _, _ = make_measurement(hex_key, 300)
+    m2, _, _ = make_measurement(poker, int(torch.nonzero(poker.contact_region)[5]))
+    T = _hypotheses(5, seed=2)
+    cpf = CPFGrasp(CPFConfig(n_particles=16, n_steps=6, mu=0.4))
+    g = torch.Generator().manual_seed(9)
+    seq = [cpf.run(m1, T_ee_obj=T, generator=g), cpf.run(m2, T_ee_obj=T, generator=g)]
+    both = cpf.run_many([m1, m2], T_ee_obj=[T, T], generator=torch.Generator().manual_seed(9))
+    for a, b in zip(seq, both, strict=True):
+        assert torch.equal(a.indices, b.indices)
+        torch.testing.assert_close(a.costs, b.costs, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(a.points_world, b.points_world)
+
+
+def test_multi_snapper_equals_each_objects_snapper(hex_key):
+    from scope_torch.cpf import _lockstep_tables
+
+    poker = load_object("poker")
+    tab = _lockstep_tables([hex_key, poker], True)
+    g = torch.Generator().manual_seed(4)
+    x = torch.stack(
+        [
+            tab["points"][s : s + n][torch.randint(n, (7, 50), generator=g)]
+            + 0.006 * torch.randn(7, 50, 3, generator=g, dtype=D)
+            for s, n in zip(tab["starts"], tab["sizes"], strict=True)
+        ],
+        1,
+    )  # (7, 2, 50, 3): object axis before the particle axis
+    got = tab["snapper"].snap(x)
+    for o, (obj, st) in enumerate(zip((hex_key, poker), tab["starts"], strict=True)):
+        own = surface_tables(obj, True)["snapper"].snap(x[:, o])
+        assert torch.equal(got[:, o], own + st)
+    got32 = tab["snapper"].snap(x.float())
+    assert (got32 == got).float().mean() > 0.99  # float32 queries: ties may flip
+
+
+def test_bad_evaluate_mode():
+    with pytest.raises(ValueError, match="evaluate"):
+        CPFConfig(evaluate="fast")

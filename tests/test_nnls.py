@@ -787,3 +787,27 @@ def test_property_nnls_matches_scipy_any_shape(seed, m, n):
     x, cost = nnls(A, b, W)
     assert bool((x >= 0).all())
     check_against_scipy(x, cost, A, b, W)
+
+
+def test_cone_nnls_gram_matches_scipy():
+    """The Gram (normal-equation) form used for CPFGrasp's cost tables, against scipy, on
+    contacts as CPFGrasp sees them (points within 10 cm, force-torque sensor weights; the
+    Gram form has no refinement step, so it is not meant for cond(M) ~ 1e8)."""
+    g = torch.Generator().manual_seed(21)
+    R, p, E, G, w, _ = cone_batch(g, 3000, False)
+    W = torch.tensor([400.0, 400.0, 400.0, 2.5e5, 2.5e5, 2.5e5], dtype=D)
+    W = W * 10 ** (torch.rand(3000, 6, dtype=D, generator=g) - 0.5)
+    w = w / w.norm(dim=-1, keepdim=True) * 10 ** (2 * torch.rand(3000, 1, dtype=D, generator=g))
+    GW = G.transpose(-1, -2) * W[..., None, :]
+    M = GW @ G
+    c = (GW @ w[..., None])[..., 0]
+    X = torch.cat((M[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]], c), -1).T.contiguous()
+    c0 = (W * w * w).sum(-1)
+    alpha, force, cost = NN.cone_nnls_gram(X, c0, E)
+    assert bool((alpha >= 0).all())
+    torch.testing.assert_close(force, E @ alpha)
+    _, ref, bn2, _, _ = scipy_reference(G @ E, w, W)
+    err = np.abs(cost.numpy() - ref) / (ref + 1e-10 * bn2)  # cancellation: ~eps c0 absolute
+    assert err.max() < 1e-4, f"max rel err {err.max():.2e}"
+    exact = cone_nnls_from_frame(R, p, E, w, W)
+    torch.testing.assert_close(cost, exact.cost, rtol=1e-6, atol=1e-9 * float(bn2.max()))

@@ -125,8 +125,9 @@ def test_refit_at_the_parent_is_the_cpf_belief(events, base_result):
     for k in ("poker", "tool"):
         for f in ("costs", "points_world", "forces_world", "log_weights"):
             assert torch.equal(getattr(t["beliefs"][k], f), getattr(res.contacts[k], f)), (k, f)
-    assert torch.equal(t["contact"], res.history[-1]["contact"])
-    assert torch.equal(t["force"], res.history[-1]["force"])
+    # SCOPE scores its pairs with losses.all_pairs (one cdist): equal up to rounding
+    torch.testing.assert_close(t["contact"], res.history[-1]["contact"], rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(t["force"], res.history[-1]["force"], rtol=1e-12, atol=1e-12)
 
 
 def test_refinement_never_makes_the_score_worse(events, base_result):

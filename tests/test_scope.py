@@ -190,3 +190,59 @@ def test_initialisation_refuses_a_box_with_almost_no_valid_grasp(event):
     far = {"poker": (0.3, 0.3, 3.0), "tool": (0.3, 0.3, 3.0)}
     with pytest.raises(ValueError, match="could not initialise the .* pose particles"):
         Scope(ScopeConfig(init_box=far, min_acceptance=0.5, **FAST)).run(event, seed=0)
+
+
+def test_penetration_counter_equals_querying_every_point(event):
+    """N_PP from the clustered counter (far points are never queried) equals the count over
+    a query of every point, on placements that overlap the tool by various amounts."""
+    from scope_torch.scope import _penetration_counter
+
+    poker, tool = event.poker.object, event.tool.object
+    pts = poker.surface_points.to(D)
+    g = torch.Generator().manual_seed(0)
+    # place the poker's points around the tool's surface: random rotations about y, offsets
+    # that put the tip region in, near and far from the tool
+    n = 60
+    th = (2 * torch.rand(n, generator=g, dtype=D) - 1) * 3.0
+    tip = pts[poker.contact_region].mean(0)
+    target = tool.surface_points[torch.randint(tool.surface_points.shape[0], (n,), generator=g)]
+    R = geo.rot_y(th)
+    shift = target - (R @ tip) + 0.01 * torch.randn(n, 3, generator=g, dtype=D)
+    T = geo.make_transform(R, shift).reshape(6, 10, 4, 4)
+    got = _penetration_counter(pts).count(T, tool)
+    d, _ = tool.sdf(geo.transform_points(T, pts), compute_grad=False)
+    ref = losses.penetration_count(d)
+    assert torch.equal(got, ref)
+    assert int((ref > 0).sum()) > 10 and int((ref == 0).sum()) > 5  # both cases occur
+    # and SCOPE's L_P from it
+    assert torch.equal((got - 3.0).clamp(min=0), losses.penetration_loss(d, 3.0))
+
+
+def test_all_pairs_equals_broadcast_losses():
+    g = torch.Generator().manual_seed(1)
+    a = torch.randn(2, 4, 7, 3, generator=g, dtype=D)
+    b = torch.randn(2, 5, 6, 3, generator=g, dtype=D)
+    wa = torch.softmax(torch.randn(2, 4, 7, generator=g, dtype=D), -1)
+    wb = torch.softmax(torch.randn(2, 5, 6, generator=g, dtype=D), -1)
+    got = losses.all_pairs(a, wa, b, wb)
+    ref = losses.contact_consistency(
+        a[:, :, None], wa[:, :, None], b[:, None], wb[:, None]
+    )  # (2, 4, 5)
+    torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-14)
+    ref_f = losses.force_alignment(a[:, :, None], wa[:, :, None], -b[:, None], wb[:, None])
+    torch.testing.assert_close(losses.all_pairs(a, wa, b, wb), ref_f, rtol=1e-12, atol=1e-14)
+
+
+def test_cost_tables_do_not_change_scope(event):
+    """SCOPE with CPFGrasp's cost tables equals SCOPE with per-particle QPs."""
+    out = {}
+    for mode in ("table", "particles"):
+        res = Scope(ScopeConfig(cpf_evaluate=mode, n_os=4, n_cs=10)).run(event, seed=2)
+        out[mode] = res
+    a, b = out["table"], out["particles"]
+    for k in ("poker", "tool"):
+        torch.testing.assert_close(a.poses[k].xzt, b.poses[k].xzt, rtol=1e-12, atol=1e-12)
+        assert torch.equal(a.contacts[k].indices, b.contacts[k].indices)
+    torch.testing.assert_close(a.history[-1]["score"], b.history[-1]["score"])
+    with pytest.raises(ValueError, match="cpf_evaluate"):
+        ScopeConfig(cpf_evaluate="gpu")
