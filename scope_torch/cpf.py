@@ -347,8 +347,8 @@ class _MultiSnapper:
             "points": torch.cat([s.points for s in snappers], 0),
             "neg_lo": -lo / self.cell,  # grid coordinate u = x / cell - lo / cell
             "top": (dims - 1).to(torch.float64),
-            "strides": strides.to(torch.float64),
-            "cell_start": torch.tensor(cell_start, dtype=torch.float64)[:, None],
+            "strides": strides.to(torch.float64)[:, 0, :, None],  # (n_obj, 3, 1)
+            "cell_start": torch.tensor(cell_start, dtype=torch.float64)[:, None, None],
         }
         self._long = {"cell_nearest": torch.cat(cells), "knn": torch.cat(knn, 0)}
         self._cache: dict[tuple, tuple[torch.Tensor, ...]] = {}
@@ -369,13 +369,16 @@ class _MultiSnapper:
                 f["cell_start"],
                 self._long["cell_nearest"].to(x.device),
                 self._long["knn"].to(x.device),
+                torch.ones(3, dtype=x.dtype, device=x.device),
             )
-        pts, neg_lo, zero, top, strides, cstart, cell_nearest, knn = self._cache[key]
+        pts, neg_lo, zero, top, strides, cstart, cell_nearest, knn, ones3 = self._cache[key]
         u = torch.round(torch.add(neg_lo, x, alpha=1.0 / self.cell))  # nearest grid node
         u = torch.clamp(u, zero, top)
-        flat = ((u.to(strides.dtype) * strides).sum(-1) + cstart).long()
+        # (reductions over a trailing dimension of size 3 are slow in eager torch on the CPU;
+        # the dot products go through matmul instead: measured ~8x faster at this size)
+        flat = (u.to(strides.dtype) @ strides + cstart).long()[..., 0]
         cand = knn[cell_nearest[flat]]  # (..., n_obj, N, k) global
-        d = (pts[cand] - x[..., None, :]).square().sum(-1)
+        d = (pts[cand] - x[..., None, :]).square() @ ones3
         return torch.gather(cand, -1, d.argmin(-1, keepdim=True))[..., 0]
 
 

@@ -16,6 +16,14 @@ this is again a projection onto a 3-D cone in the metric ``G^T Sigma^-1 G``: sol
 in batch by :func:`~scope_torch.nnls.cone_nnls`. ``log p = spread * QP / qp_scale`` (the
 authors' -0.5 and 10), normalised with logsumexp.
 
+Measurements: :meth:`RobotCPF.run` takes one residual vector per trial (one sample, or the
+bias-corrected mean of a steady-contact window, :func:`~scope_torch.observer.window_residual`,
+with its predicted std as ``sigma_tau``) and makes ``n_steps`` updates with it (the paper's
+Alg. 1); :meth:`RobotCPF.run_series` takes the window's samples ``(..., T, n)`` and makes one
+update per sample (the CPF of Manuelli & Tedrake as a filter over time). ``gain_std`` adds a
+relative (gain / model) error that no steady-window calibration sees. docs/proprioception.md
+compares the three measurement models of :func:`eval_robot_cpf`.
+
 Surface: deterministic samples (~3 mm apart) with outward normals on every collision
 primitive of the moving links (capsules, cylinders, boxes, spheres; :func:`robot_surface`),
 stored in the frame of the body that moves them (the hand and the fingers, at a fixed gripper
@@ -70,6 +78,8 @@ __all__ = [
     "primitive_sdf",
     "robot_surface",
     "sample_primitive_surface",
+    "MEASUREMENTS",
+    "default_eval_config",
     "EVAL_LINKS",
 ]
 
@@ -510,6 +520,10 @@ class RobotCPFConfig:
             collision primitives).
         bury_tol: samples deeper than this (m) inside another body's primitive are masked.
         min_torque_sigma: whitened |gamma| below this raises NoContactError.
+        gain_std: relative per-joint error of the residual (the gain / model error of the
+            torque estimate, ``sim.SensorNoise.joint_gain_std``), which a steady-window
+            calibration cannot see: the filter's variance is
+            ``sigma_tau_j^2 + (gain_std * gamma_j)^2`` (default 0: ``sigma_tau`` only).
         record_history: keep per-step particles and weights.
     """
 
@@ -525,6 +539,7 @@ class RobotCPFConfig:
     links: tuple[str, ...] | None = None
     bury_tol: float = 0.001
     min_torque_sigma: float = 3.0
+    gain_std: float = 0.0
     record_history: bool = False
 
     def __post_init__(self) -> None:
@@ -544,6 +559,8 @@ class RobotCPFConfig:
             raise ValueError(f"RobotCPFConfig.qp_scale must be > 0, got {self.qp_scale}")
         if not self.spacing > 0:
             raise ValueError(f"RobotCPFConfig.spacing must be > 0, got {self.spacing}")
+        if not (self.gain_std >= 0 and math.isfinite(self.gain_std)):
+            raise ValueError(f"RobotCPFConfig.gain_std must be >= 0, got {self.gain_std}")
         if self.links is not None:
             self.links = tuple(self.links)
 
@@ -641,14 +658,18 @@ class RobotCPF:
         generator: torch.Generator | None = None,
         dtype: torch.dtype = torch.float64,
         device: Any = None,
+        n_updates: int | None = None,
     ) -> RobotCPFDraws:
+        """The random numbers of one run; ``n_updates`` measurement updates (default
+        ``config.n_steps``; :meth:`run_series` makes one per sample)."""
         c = self.config
         b = tuple(batch_shape)
+        m = c.n_steps if n_updates is None else int(n_updates)
         kw = dict(dtype=dtype, device=device, generator=generator)
         return RobotCPFDraws(
             init=torch.rand(*b, c.n_init, **kw),
-            motion=torch.rand(c.n_steps - 1, *b, c.n_particles, 3, **kw),
-            resample=torch.rand(c.n_steps, *b, **kw),
+            motion=torch.rand(m - 1, *b, c.n_particles, 3, **kw),
+            resample=torch.rand(m, *b, **kw),
         )
 
     def _check(self, robot, q, gamma, sigma_tau):
@@ -677,6 +698,8 @@ class RobotCPF:
             ) from None
         if not bool(torch.isfinite(sig).all()) or bool((sig <= 0).any()):
             raise ValueError("sigma_tau must be finite and > 0 (joint torque noise std, N m)")
+        if self.config.gain_std > 0:
+            sig = (sig.square() + (self.config.gain_std * gamma).square()).sqrt()
         z = (gamma / sig).norm(dim=-1)
         low = z < self.config.min_torque_sigma
         if bool(low.any()):
@@ -698,13 +721,17 @@ class RobotCPF:
         draws: RobotCPFDraws | None = None,
         gripper_width: float | None = None,
     ) -> RobotContactBelief:
-        """Locate one contact per trial from residual joint torques.
+        """Locate one contact per trial from one residual measurement (``config.n_steps``
+        updates, all with the same ``gamma``: the paper's Alg. 1).
 
         Args:
             robot: the :class:`~scope_torch.robot.Robot`.
             q: joint positions ``(..., n)`` at the event (rad).
-            gamma: residual (external) joint torques ``(..., n)`` (N m), ``tau_ext = J_c^T f``.
-            sigma_tau: joint torque noise std (N m): scalar, ``(n,)`` or ``(..., n)``.
+            gamma: residual (external) joint torques ``(..., n)`` (N m), ``tau_ext = J_c^T f``:
+                one sample, or a window's bias-corrected mean
+                (:func:`~scope_torch.observer.window_residual`).
+            sigma_tau: the noise std of ``gamma`` (N m): scalar, ``(n,)`` or ``(..., n)``; for
+                a window mean, its ``sem`` (not the per-sample std).
             generator: torch.Generator for the draws (ignored with ``draws``).
             draws: replay a :class:`RobotCPFDraws`.
             gripper_width: finger opening (m) for the finger surfaces (default 0.08).
@@ -713,33 +740,121 @@ class RobotCPF:
         """
         c = self.config
         q, gamma, sig = self._check(robot, q, gamma, sigma_tau)
+        n = robot.n_joints
+        gam = gamma[..., None, :].expand(*gamma.shape[:-1], c.n_steps, n)
+        return self._filter(robot, q, gam, sig, generator, draws, gripper_width)
+
+    def run_series(
+        self,
+        robot: Any,
+        q: Any,
+        gamma: Any,
+        sigma_tau: Any,
+        generator: torch.Generator | None = None,
+        *,
+        t: Any = None,
+        draws: RobotCPFDraws | None = None,
+        gripper_width: float | None = None,
+    ) -> RobotContactBelief:
+        """The CPF over a residual time series (Manuelli & Tedrake 2016): one measurement
+        update per sample while the contact persists, the particles carried from sample to
+        sample by the motion model.
+
+        Args:
+            robot: the :class:`~scope_torch.robot.Robot`.
+            q: joint positions ``(..., n)``: the (held) configuration over the window.
+            gamma: residual samples ``(..., T, n)`` (N m), bias-corrected (e.g.
+                :attr:`~scope_torch.observer.ResidualWindow.samples`).
+            sigma_tau: the per-sample noise std (N m): scalar, ``(n,)`` or ``(..., n)``
+                (e.g. :attr:`~scope_torch.observer.ResidualWindow.std`).
+            t: optional time stamps ``(T,)`` or ``(..., T)`` (s): checked (finite, strictly
+                increasing, one per sample); the filter itself is sampled.
+            generator, draws, gripper_width: as :meth:`run` (``draws`` with ``T`` updates:
+                ``self.draw(batch, n_updates=T)``).
+
+        Each update weighs the particles by the current sample only (``log w = spread *
+        QP(gamma_k | r) / qp_scale``), then resamples and moves them: information accumulates
+        through the particle set, not through the weights. ``config.n_steps`` is not used.
+        The contact check (``min_torque_sigma``) is on the series mean, whitened by
+        ``sigma_tau / sqrt(T)``. ``config.gain_std`` is an error shared by all samples: its
+        variance ``(gain_std * mean gamma)^2`` is counted once over the series (``T`` times
+        per sample).
+        """
+        n = robot.n_joints
+        qt = robot._as_q(q, "q")
+        g = _as_float(gamma, "gamma", qt.dtype, qt.device)
+        if g.ndim < 2 or g.shape[-1] != n:
+            raise ValueError(f"gamma must have shape (..., T, {n}); got {tuple(g.shape)}")
+        if tuple(g.shape[:-2]) != tuple(qt.shape[:-1]):
+            raise ValueError(
+                f"gamma (..., T, n) must have the batch shape of q {tuple(qt.shape[:-1])}; "
+                f"got {tuple(g.shape)}"
+            )
+        T = g.shape[-2]
+        bad = ~torch.isfinite(g)
+        if bool(bad.any()):
+            k = int(torch.nonzero(bad.reshape(-1, T, n).any(-1).any(0))[0, 0])
+            raise ValueError(f"gamma contains NaN or inf (first at sample {k})")
+        if t is not None:
+            tt = _as_float(t, "t", qt.dtype, qt.device)
+            if tt.ndim < 1 or tt.shape[-1] != T:
+                raise ValueError(
+                    f"t must have one time stamp per sample: shape (T,) or (..., T) with "
+                    f"T = {T}; got {tuple(tt.shape)}"
+                )
+            if not bool(torch.isfinite(tt).all()):
+                raise ValueError("t contains NaN or inf")
+            if T > 1 and bool((tt.diff(dim=-1) <= 0).any()):
+                k = int(torch.nonzero((tt.diff(dim=-1) <= 0).reshape(-1, T - 1).any(0))[0, 0])
+                raise ValueError(
+                    f"time stamps must be strictly increasing: t[{k + 1}] <= t[{k}] "
+                    "(duplicated or out-of-order samples)"
+                )
+        # the shape and contact checks on the series mean (noise std / sqrt(T))
+        sig_t = _as_float(sigma_tau, "sigma_tau", qt.dtype, qt.device)
+        qt, _, sig = self._check(robot, qt, g.mean(-2), sig_t / math.sqrt(T))
+        sig = sig * math.sqrt(T)
+        return self._filter(robot, qt, g, sig, generator, draws, gripper_width)
+
+    def _filter(
+        self,
+        robot: Any,
+        q: torch.Tensor,
+        gam_series: torch.Tensor,
+        sig: torch.Tensor,
+        generator: torch.Generator | None,
+        draws: RobotCPFDraws | None,
+        gripper_width: float | None,
+    ) -> RobotContactBelief:
+        """The filter: ``gam_series (..., M, n)`` is the measurement of each of the ``M``
+        updates (the first sweep uses the first), ``sig (..., n)`` its noise std."""
+        c = self.config
         batch = tuple(q.shape[:-1])
         dtype, device = q.dtype, q.device
         n = robot.n_joints
         B = math.prod(batch)
-        qf, gf, wf = q.reshape(B, n), gamma.reshape(B, n), (1.0 / sig.reshape(B, n)) ** 2
+        M = gam_series.shape[-2]
+        qf, wf = q.reshape(B, n), (1.0 / sig.reshape(B, n)) ** 2
+        gs = gam_series.reshape(B, M, n)
         surf = robot_surface(robot, c.spacing, gripper_width)
         st = surf.as_(dtype, device)
         dyn = dynamics_model(robot, surf.gripper_width)
         prism = dyn._c(dtype, device)["prismatic"]
         if draws is None:
-            draws = self.draw(batch, generator, dtype, device)
+            draws = self.draw(batch, generator, dtype, device, n_updates=M)
         elif tuple(draws.init.shape) != (*batch, c.n_init) or tuple(draws.motion.shape) != (
-            c.n_steps - 1,
+            M - 1,
             *batch,
             c.n_particles,
             3,
         ):
             raise ValueError(
                 f"draws do not match the run (batch {batch}, n_init {c.n_init}, "
-                f"n_particles {c.n_particles}, n_steps {c.n_steps})"
+                f"n_particles {c.n_particles}, {M} updates)"
             )
         d_init = draws.init.reshape(B, c.n_init).to(dtype=dtype, device=device)
-        d_mot = draws.motion.reshape(c.n_steps - 1, B, c.n_particles, 3).to(
-            dtype=dtype, device=device
-        )
-        d_res = draws.resample.reshape(c.n_steps, B).to(dtype=dtype, device=device)
-
+        d_mot = draws.motion.reshape(M - 1, B, c.n_particles, 3).to(dtype=dtype, device=device)
+        d_res = draws.resample.reshape(M, B).to(dtype=dtype, device=device)
         with torch.no_grad():
             R, p, z = _body_poses(dyn, qf)
             X, Nw = _world_samples(st, R, p)
@@ -762,11 +877,11 @@ class RobotCPF:
             idx = torch.searchsorted(cum, rank + 1)
         edges = friction_cone_edges(c.mu, c.n_edges, dtype=dtype, device=device)
         rows = torch.arange(B, device=device)[:, None]
-        gam = gf[:, None, :]
         wt = wf[:, None, :]
         history: list[dict[str, torch.Tensor]] | None = [] if c.record_history else None
 
-        def score(idx):
+        def score(idx, k):
+            gam = gs[:, k, None, :]
             x = X[rows, idx]  # (B, N, 3)
             body = st["body"][idx]
             JT = contact_jacobians(z[:, None], p[:, None], x, body, prism)  # (B, N, n, 3)
@@ -781,11 +896,11 @@ class RobotCPF:
                 )
             return x, Rc, res
 
-        x, Rc, res = score(idx)
+        x, Rc, res = score(idx, 0)
         log_w = normalize_log_weights(c.spread * res.cost / c.qp_scale)
         if history is not None:
             history.append({"indices": idx, "points": x, "log_weights": log_w})
-        for step in range(1, c.n_steps):
+        for step in range(1, M):
             pick = low_variance_resample(log_w, n=c.n_particles, u=d_res[step - 1])
             idx = torch.gather(idx, -1, pick)
             if c.step_size > 0:
@@ -800,14 +915,14 @@ class RobotCPF:
                         new[tb, pb] = n2
                         found[tb, pb] = f2
                     idx = torch.where(found, new, idx)
-            x, Rc, res = score(idx)
+            x, Rc, res = score(idx, step)
             log_w = normalize_log_weights(c.spread * res.cost / c.qp_scale)
             if history is not None:
                 history.append({"indices": idx, "points": x, "log_weights": log_w})
-        if c.n_steps == 1:  # only the first sweep: keep the n_particles best-resampled
+        if M == 1:  # only the first sweep: keep the n_particles best-resampled
             pick = low_variance_resample(log_w, n=c.n_particles, u=d_res[0])
             idx = torch.gather(idx, -1, pick)
-            x, Rc, res = score(idx)
+            x, Rc, res = score(idx, 0)
             log_w = normalize_log_weights(c.spread * res.cost / c.qp_scale)
         N = c.n_particles
         f_w = _mv(Rc, res.force)
@@ -879,6 +994,74 @@ def _sample_contacts(
     return q, [links[int(i)] for i in li], x, nrm, f, tau
 
 
+MEASUREMENTS = ("window", "series", "sample")
+
+
+def default_eval_config(
+    measurement: str = "window", noise: Any = None, window_sigma: str = "sem"
+) -> RobotCPFConfig:
+    """The filter settings of :func:`eval_robot_cpf` per measurement model.
+
+    ``"sample"``, and ``"window"`` with ``window_sigma="std"`` (the authors' pipeline: the
+    per-sample ``Sigma_m`` with the window mean): :class:`RobotCPFConfig` defaults (their
+    tempered likelihood, ``qp_scale`` 10). ``"window"`` (``window_sigma="sem"``) and
+    ``"series"``: the measurement's noise is calibrated (the window mean's predicted std, or
+    the per-sample std) and the sensor's relative accuracy ``noise.joint_gain_std`` (default
+    ``sim.SensorNoise()``: 2 %) enters as ``gain_std``, so the paper's likelihood
+    ``exp(-QP / 2)`` is used untempered (``qp_scale`` 1); that posterior is sharper, so the
+    first sweep scores 5000 surface samples instead of 2000 (with 2000 it misses the true mode
+    in a few trials; docs/proprioception.md).
+    """
+    if measurement not in MEASUREMENTS:
+        raise ValueError(f"measurement must be one of {MEASUREMENTS}, got {measurement!r}")
+    if measurement == "sample" or (measurement == "window" and window_sigma == "std"):
+        return RobotCPFConfig()
+    if noise is None:
+        from .sim.noise import SensorNoise
+
+        noise = SensorNoise()
+    return RobotCPFConfig(qp_scale=1.0, gain_std=float(noise.joint_gain_std), n_init=5000)
+
+
+def _residual_series(
+    robot: Any,
+    tau: torch.Tensor,
+    win: Any,
+    noise: Any,
+    std: torch.Tensor,
+    gen: torch.Generator,
+    process: str,
+    gain: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Residual series ``(B, T, n)`` and time stamps ``(T,)`` for true torques ``tau (B, n)``:
+    the simulator's holding-arm model (:func:`scope_torch.sim.noise.simulate_joint_torques`,
+    batched): a per-joint bias and gain error per trial, the contact profile ``[steady | ramp
+    | contact]``, white noise ``std`` per sample. ``process="observer"``: the white noise is
+    on the measured joint torques and, with the contact torques, reaches the residual through
+    the observer's first-order lag ``K_I = gain`` (started 200 samples before the series, so
+    its noise is stationary)."""
+    from .sim.noise import contact_profile
+
+    B, n = tau.shape
+    T = win.length
+    bias = torch.as_tensor(noise.joint_torque_bias_std, dtype=tau.dtype)
+    bias = bias * torch.randn(B, n, generator=gen, dtype=tau.dtype)
+    g = 1.0 + noise.joint_gain_std * torch.randn(B, n, generator=gen, dtype=tau.dtype)
+    prof = contact_profile(win, tau.dtype)
+    warm = 200 if process == "observer" else 0
+    white = std * torch.randn(B, warm + T, n, generator=gen, dtype=tau.dtype)
+    t = torch.arange(T, dtype=tau.dtype) / win.rate_hz
+    x = torch.cat([torch.zeros(warm, dtype=tau.dtype), prof])[None, :, None] * (g * tau)[:, None]
+    if process == "white":
+        return bias[:, None] + x + white, t
+    from .observer import ResidualObserver
+
+    tw = torch.arange(warm + T, dtype=tau.dtype) / win.rate_hz
+    z = torch.zeros_like(white)
+    gamma = ResidualObserver(robot, gain).run_terms(tw, z, -(x + white), z)[:, warm:]
+    return bias[:, None] + gamma, t
+
+
 def eval_robot_cpf(
     trials: int = 10,
     seed: int = 0,
@@ -889,38 +1072,105 @@ def eval_robot_cpf(
     config: RobotCPFConfig | None = None,
     gripper_width: float = 0.08,
     robot: Any = None,
+    measurement: str = "window",
+    *,
+    noise: Any = None,
+    window: Any = None,
+    noise_process: str = "white",
+    window_sigma: str = "sem",
+    observer_gain: float = 50.0,
 ) -> dict[str, Any]:
     """The robot-link CPF on simulated single contacts (one batched run over all trials).
 
     Each trial: ``q`` uniform within the joint limits (5 cm / 0.05 rad inside), a link drawn
     uniformly from ``links``, a surface point of it drawn uniformly (not buried in another
     link), a push of ``force_range`` newtons inside a cone of ``mu_true`` about the inward
-    normal, ``gamma = J_c^T f + N(0, noise_std^2)`` (per joint; scalar or (n,)). The filter
-    sees ``q``, ``gamma`` and ``sigma_tau = noise_std``. Errors are distances from the
-    weighted-mean particle (and from the best particle) to the true point.
+    normal, true residual ``tau = J_c^T f``. Errors are distances from the weighted-mean
+    particle (and from the best particle) to the true point.
 
-    ``noise_std`` defaults to the simulator's Franka joint-torque profile
-    (``sim.SensorNoise().joint_torque_std``: 0.18, 0.15, 0.15, 0.12 N m on joints 1-4 and
-    0.03 N m on the wrist joints 5-7). ``links`` defaults to :data:`EVAL_LINKS`.
+    ``measurement`` (what the filter sees; docs/proprioception.md):
+
+    - ``"window"`` (default): the simulator's holding-arm measurement. A 1 kHz residual series
+      ``[n_steady | n_ramp | n_contact]`` (``window``, default ``sim.WindowConfig()``: 300,
+      50, 100 samples) with the per-joint bias, the 2 % gain error and white per-sample noise
+      of ``noise`` (default ``sim.SensorNoise()``), reduced with
+      :func:`~scope_torch.observer.window_residual`: bias and per-sample std calibrated on the
+      steady window (the paper's ``Sigma_m``), the bias-corrected contact-window mean as
+      ``gamma``, its predicted std (``window_sigma="sem"``) as ``sigma_tau``;
+      ``window_sigma="std"`` passes the per-sample std instead (the paper's ``Sigma_m`` used
+      as is, for comparison).
+    - ``"series"``: the same series; :meth:`RobotCPF.run_series` makes one update per
+      bias-corrected contact-window sample with the per-sample std.
+    - ``"sample"``: the old single-sample model, ``gamma = tau + N(0, noise_std^2)``,
+      ``sigma_tau = noise_std`` (no bias, no gain error).
+
+    ``config`` defaults to :func:`default_eval_config` of the measurement (window / series:
+    ``qp_scale`` 1 and ``gain_std = noise.joint_gain_std``; sample and window with
+    ``window_sigma="std"``: the authors' defaults).
+    ``sigma_tau_mean`` in the result is the per-joint mean of the ``sigma_tau`` passed (before
+    ``gain_std``), ``measurement_error_rms`` the rms of ``gamma - J_c^T f`` over the trials.
+
+    ``noise_std`` (scalar or (n,), N m) replaces ``noise.joint_torque_std``, the per-sample
+    white noise (default: the Franka profile 0.18, 0.15, 0.15, 0.12, 0.03, 0.03, 0.03).
+    ``noise_process="observer"`` puts that noise on the measured joint torques, which reach
+    the residual through the observer's lag (gain ``observer_gain``) instead of on the
+    residual itself (the simulator's model, ``"white"``).
     """
     from .robot import load_robot
+    from .sim.noise import SensorNoise, WindowConfig
 
+    if measurement not in MEASUREMENTS:
+        raise ValueError(f"measurement must be one of {MEASUREMENTS}, got {measurement!r}")
+    if noise_process not in ("white", "observer"):
+        raise ValueError(f"noise_process must be 'white' or 'observer', got {noise_process!r}")
+    if window_sigma not in ("sem", "std"):
+        raise ValueError(f"window_sigma must be 'sem' or 'std', got {window_sigma!r}")
     robot = robot or load_robot("panda")
+    noise = noise or SensorNoise()
+    win = window or WindowConfig()
+    if win.reduce != "mean":
+        raise ValueError(
+            "eval_robot_cpf reduces the window by its mean (measurement='sample' "
+            "is the single-sample model)"
+        )
     if noise_std is None:
-        from .sim.noise import SensorNoise
-
-        noise_std = SensorNoise().joint_torque_std
-    cfg = config or RobotCPFConfig()
+        noise_std = noise.joint_torque_std
+    cfg = config or default_eval_config(measurement, noise, window_sigma)
     gen = torch.Generator().manual_seed(int(seed))
     q, tlinks, x, _nrm, f, tau = _sample_contacts(
         robot, trials, gen, tuple(links), force_range, mu_true, gripper_width
     )
     sig = _as_float(noise_std, "noise_std").expand(robot.n_joints)
-    gamma = tau + sig * torch.randn(tau.shape, generator=gen, dtype=torch.float64)
     cpf = RobotCPF(cfg)
-    t0 = time.perf_counter()
-    bel = cpf.run(robot, q, gamma, sig, generator=gen, gripper_width=gripper_width)
+    if measurement == "sample":
+        gamma = tau + sig * torch.randn(tau.shape, generator=gen, dtype=torch.float64)
+        sigma_tau = sig.expand_as(gamma)
+        t0 = time.perf_counter()
+        bel = cpf.run(robot, q, gamma, sig, generator=gen, gripper_width=gripper_width)
+    else:
+        from .observer import window_residual
+
+        series, t = _residual_series(robot, tau, win, noise, sig, gen, noise_process, observer_gain)
+        rw = window_residual(series, win.steady, win.contact, t=t)
+        gamma = rw.tau_ext
+        t0 = time.perf_counter()
+        if measurement == "window":
+            sigma_tau = rw.sem if window_sigma == "sem" else rw.std
+            bel = cpf.run(robot, q, gamma, sigma_tau, generator=gen, gripper_width=gripper_width)
+        else:
+            sigma_tau = rw.std
+            a, b = win.contact
+            bel = cpf.run_series(
+                robot,
+                q,
+                rw.samples,
+                rw.std,
+                generator=gen,
+                t=t[a:b],
+                gripper_width=gripper_width,
+            )
     elapsed = time.perf_counter() - t0
+    meas_err = gamma - tau
     mean_err = (bel.mean_point() - x).norm(dim=-1) * 100
     best_err = (bel.best_point() - x).norm(dim=-1) * 100
     map_link = [bel.link_names[int(i)] for i in bel.map_link()]
@@ -942,7 +1192,20 @@ def eval_robot_cpf(
     return {
         "trials": trials,
         "seed": seed,
+        "measurement": measurement,
+        "noise_process": noise_process if measurement != "sample" else "white",
+        "window": None
+        if measurement == "sample"
+        else {
+            "n_steady": win.n_steady,
+            "n_ramp": win.n_ramp,
+            "n_contact": win.n_contact,
+            "rate_hz": win.rate_hz,
+            "sigma": window_sigma if measurement == "window" else "std",
+        },
         "noise_std": sig.tolist(),
+        "sigma_tau_mean": sigma_tau.mean(0).tolist(),
+        "measurement_error_rms": meas_err.square().mean(0).sqrt().tolist(),
         "links": list(links),
         "mean_error_cm": float(mean_err.mean()),
         "median_error_cm": float(mean_err.median()),
@@ -973,9 +1236,19 @@ def format_robot_cpf(res: dict[str, Any]) -> str:
     """A text table of :func:`eval_robot_cpf`'s result."""
     ns = res["noise_std"]
     noise = f"{ns[0]:.3g}" if len(set(ns)) == 1 else "(" + ", ".join(f"{v:.3g}" for v in ns) + ")"
+    meas = res.get("measurement", "sample")
+    if meas == "sample":
+        how = "one residual sample"
+    else:
+        w = res["window"]
+        how = (
+            f"{w['n_contact']}-sample contact window at {w['rate_hz']:g} Hz, "
+            + ("mean, sigma " + w["sigma"] if meas == "window" else "one update per sample")
+            + f", {res['noise_process']} noise"
+        )
     lines = [
         f"CPF on the robot's links ({res['trials']} trials, seed {res['seed']}, joint torque "
-        f"noise {noise} N m)",
+        f"noise {noise} N m per sample; {meas}: {how})",
         f"{'link':16s}{'trials':>7s}{'mean (cm)':>11s}{'median':>9s}{'best':>8s}{'link ok':>9s}",
     ]
     for ln, d in res["per_link_detail"].items():

@@ -366,11 +366,34 @@ def _cpu(x: Any) -> Any:
     return x
 
 
-def _sample(trials: int, seed: int, tool: str, poker: str, quiet: bool, device: Any = None) -> Any:
+#: ``truth=`` of the SCOPE evaluations: where the simulator puts the true in-hand poses.
+#: "box": uniform in the prior box (every trial a different grasp; the default, the harder and
+#: more general test); "nominal": the nominal grasp in every trial, as in the paper, whose ground
+#: truth was one calibrated crosshair grasp with the prior box centred on it (the poker keeps
+#: its mounting-calibration error). The random initialisation is the same in both.
+TRUTH_PROTOCOLS = {
+    "box": {},
+    "nominal": {"tool_spread": (0.0, 0.0, 0.0), "poker_spread": (0.0, 0.0, 0.0)},
+}
+
+
+def _sample(
+    trials: int,
+    seed: int,
+    tool: str,
+    poker: str,
+    quiet: bool,
+    device: Any = None,
+    truth: str = "box",
+) -> Any:
     from . import sim
 
+    if truth not in TRUTH_PROTOCOLS:
+        raise ValueError(f"truth must be one of {sorted(TRUTH_PROTOCOLS)}, got {truth!r}")
     t0 = time.perf_counter()
-    ev = sim.sample_dual_arm_events(trials, seed=seed, tool=tool, poker=poker)
+    ev = sim.sample_dual_arm_events(
+        trials, seed=seed, tool=tool, poker=poker, **TRUTH_PROTOCOLS[truth]
+    )
     _log(quiet, f"sampled {trials} events in {time.perf_counter() - t0:.1f} s")
     if device is not None and torch.device(device).type != "cpu":
         ev = ev.to(device=device)
@@ -424,9 +447,13 @@ def eval_ablation(
     plot_dir: str | Path | None = None,
     device: Any = None,
     figures: dict[str, str] | None = None,
+    truth: str = "box",
     **overrides: Any,
 ) -> list[dict[str, Any]]:
     """The paper's ablation: the seven combinations of L_P, L_C, L_F on the same trials.
+
+    ``truth``: "box" (true poses uniform in the prior box) or "nominal" (the paper's protocol,
+    see ``TRUTH_PROTOCOLS``).
 
     ``plot_dir``: write ``ablation.png`` (every row beside the paper's) and, for the row with
     all three losses (the paper's main experiment), ``results.png`` and ``pose_samples.png``;
@@ -436,7 +463,7 @@ def eval_ablation(
 
     combos = [c for r in (1, 2, 3) for c in itertools.combinations(LOSS_NAMES, r)]
     order = [c for c in PAPER_ABLATION if c in combos]
-    events = _sample(trials, seed, tool, poker, quiet, device)
+    events = _sample(trials, seed, tool, poker, quiet, device, truth)
     kept: list = []
     full = order.index(tuple(LOSS_NAMES))
     rows = eval_scope_rows(
@@ -488,6 +515,7 @@ def eval_sweep(
     device: Any = None,
     figures: dict[str, str] | None = None,
     fig_name: str = "sweep",
+    truth: str = "box",
     **overrides: Any,
 ) -> list[dict[str, Any]]:
     """The paper's hyperparameter sweep over N_clp x N_opp on the same trials.
@@ -503,7 +531,7 @@ def eval_sweep(
         grid = extended_grid() if extended else list(itertools.product(n_clp, n_opp))
     for k in ("n_clp", "n_opp"):
         overrides.pop(k, None)
-    events = _sample(trials, seed, tool, poker, quiet, device)
+    events = _sample(trials, seed, tool, poker, quiet, device, truth)
     rows = eval_scope_rows(
         events,
         [ScopeConfig(n_clp=a, n_opp=b, **overrides) for a, b in grid],
@@ -657,7 +685,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     n_opp = _ints(args.n_opp, "--n-opp")
     what = args.what
     ov = _overrides(n_os=args.n_os, n_cs=args.n_cs)
-    tag = f"{args.trials} trials, seed {seed}, {threads} thread(s), {device}"
+    tag = f"{args.trials} trials, seed {seed}, {threads} thread(s), {device}, truth {args.truth}"
     if what == "cpfgrasp":
         from .cpf import CPFConfig
 
@@ -685,7 +713,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         )
         figs: dict[str, str] = {}
         rows = eval_ablation(
-            args.trials, seed, quiet=quiet, plot_dir=args.plot, device=device, figures=figs, **ov
+            args.trials,
+            seed,
+            quiet=quiet,
+            plot_dir=args.plot,
+            device=device,
+            figures=figs,
+            truth=args.truth,
+            **ov,
         )
         print(
             f"SCOPE ablation on the simulator ({tag}); mean +- std over trials; the paper's "
@@ -713,6 +748,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             plot_dir=args.plot,
             device=device,
             figures=figs,
+            truth=args.truth,
             **ov,
         )
         print(
@@ -729,7 +765,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         eval_robot_cpf, format_robot_cpf = _lazy(
             "cpf_robot", "eval_robot_cpf", "format_robot_cpf", command="eval cpf"
         )
-        res = _call(eval_robot_cpf, args.trials, seed)
+        res = _call(
+            eval_robot_cpf,
+            args.trials,
+            seed,
+            measurement=args.measurement,
+            noise_process=args.noise_process,
+        )
         print(format_robot_cpf(res))
         _write_json(args.json, res)
     elif what == "refine":
@@ -808,6 +850,13 @@ def add_commands(sub: Any) -> None:
         default=None,
         help="N_opp: sweep: comma-separated values (default 5,10); ablation: one value",
     )
+    s.add_argument(
+        "--truth",
+        choices=sorted(TRUTH_PROTOCOLS),
+        default="box",
+        help="ablation, sweep: true in-hand poses uniform in the prior box (default) or the "
+        "nominal grasp in every trial (the paper's protocol)",
+    )
     s.add_argument("--n-os", type=int, default=None, help="override N_os (pose iterations)")
     s.add_argument("--n-cs", type=int, default=None, help="override N_cs (CPFGrasp steps)")
     s.add_argument(
@@ -815,6 +864,20 @@ def add_commands(sub: Any) -> None:
         action="store_true",
         help="sweep: the paper's grid plus N_clp 10..80 at N_opp 10 and N_opp 5..40 at "
         "N_clp 20 (where accuracy saturates)",
+    )
+    s.add_argument(
+        "--measurement",
+        choices=["window", "series", "sample"],
+        default=None,
+        help="cpf: what the filter sees: a contact window's mean (default), one update per "
+        "window sample, or one residual sample (the old model)",
+    )
+    s.add_argument(
+        "--noise-process",
+        choices=["white", "observer"],
+        default=None,
+        help="cpf: white noise on the residual (default, the simulator's) or on the measured "
+        "torques through the observer's lag",
     )
     s.add_argument("--checkpoint", default=None, help="prior: the trained prior checkpoint")
     s.add_argument("--device", default="cpu", help="cpu or cuda")

@@ -43,10 +43,12 @@ __all__ = [
     "ContactTrajectory",
     "JointPDController",
     "ResidualObserver",
+    "ResidualWindow",
     "arm_measurement_from_joint_data",
     "first_order_response",
     "measurement_from_joint_data",
     "simulate_contact_trajectory",
+    "window_residual",
 ]
 
 
@@ -500,6 +502,138 @@ def _window(w: Any, T: int, name: str) -> tuple[int, int]:
     return a, b
 
 
+@dataclass
+class ResidualWindow:
+    """A residual series reduced over a steady-contact window (:func:`window_residual`).
+
+    ``tau_ext (..., n)``: the contact window's mean minus the steady window's mean (the
+    bias); ``bias (..., n)``; ``std (..., n)``: per-sample std on the bias-corrected steady
+    window (the paper's ``Sigma_m`` diagonal, square-rooted); ``sem (..., n)``: the std of
+    ``tau_ext`` that this noise produces (both means' noise, their correlation included);
+    ``rho (..., n)``: the lag-1 autocorrelation of the noise model (0 for white);
+    ``samples (..., n_contact, n)``: the bias-corrected contact-window samples (the input of
+    :meth:`~scope_torch.cpf_robot.RobotCPF.run_series`); ``steady``, ``contact``: the windows.
+    """
+
+    tau_ext: torch.Tensor
+    bias: torch.Tensor
+    std: torch.Tensor
+    sem: torch.Tensor
+    rho: torch.Tensor
+    samples: torch.Tensor
+    steady: tuple[int, int]
+    contact: tuple[int, int]
+
+
+def _ar1_mean_var(rho: torch.Tensor, N: int) -> torch.Tensor:
+    """``Var(mean of N samples) / sigma^2`` of a stationary AR(1) with lag-1 correlation rho:
+    ``(N + 2 sum_{k=1}^{N-1} (N - k) rho^k) / N^2`` (``1/N`` for white noise)."""
+    if N == 1:
+        return torch.ones_like(rho)
+    k = torch.arange(1, N, dtype=rho.dtype, device=rho.device)
+    return (N + 2.0 * ((N - k) * rho[..., None] ** k).sum(-1)) / N**2
+
+
+def _geo_sum(rho: torch.Tensor, N: int) -> torch.Tensor:
+    k = torch.arange(N, dtype=rho.dtype, device=rho.device)
+    return (rho[..., None] ** k).sum(-1)
+
+
+def window_residual(
+    gamma: Any,
+    steady: tuple[int, int],
+    contact: tuple[int, int],
+    *,
+    t: Any = None,
+    correlation: str = "ar1",
+    rate_tol: float = 0.05,
+) -> ResidualWindow:
+    """Reduce a residual series ``gamma (..., T, n)`` to one contact measurement, the paper's
+    way: bias to zero on the ``steady`` window (samples before the contact), fit a Gaussian per
+    joint there, take the bias-corrected mean of the ``contact`` window.
+
+    The noise of that mean (``sem``) is predicted from the steady window: white noise gives
+    ``std * sqrt(1/n_contact + 1/n_steady)``; ``correlation="ar1"`` (default) fits the lag-1
+    autocorrelation ``rho`` per joint on the steady window (with the first-order small-sample
+    bias correction ``+ (1 + 4 rho) / n_steady``) and uses the AR(1) variance of both
+    means and their covariance (``rho^gap`` between the windows), which covers the observer's
+    first-order lag (white joint-torque noise through ``1/K_I`` is an AR(1) with
+    ``rho ~ exp(-K_I dt)``) and low-pass filtered estimates such as Franka's
+    ``tau_ext_hat_filtered``; it reduces to the white formula when ``rho ~ 0``.
+    ``correlation="white"`` forces ``rho = 0``.
+
+    Windows are sample ranges ``(start, end)``, disjoint; the steady window needs >= 3
+    samples. ``t`` (optional, ``(T,)`` or ``(..., T)``, s) is checked: finite, strictly
+    increasing and, for ``"ar1"``, uniformly sampled within ``rate_tol`` (relative) over the
+    two windows.
+    """
+    g = _tensor(gamma, "gamma")
+    if g.ndim < 2:
+        raise ValueError(f"gamma must have shape (..., T, n); got {tuple(g.shape)}")
+    T = g.shape[-2]
+    if not bool(torch.isfinite(g).all()):
+        raise ValueError(f"gamma contains NaN or inf (first at sample {_first_bad(g, -2)})")
+    a, b = _window(steady, T, "steady")
+    c, d = _window(contact, T, "contact")
+    if b - a < 3:
+        raise ValueError("the steady window needs at least 3 samples (a variance and a lag)")
+    if not (b <= c or d <= a):
+        raise ValueError(f"steady {steady} and contact {contact} windows must not overlap")
+    if correlation not in ("ar1", "white"):
+        raise ValueError(f"correlation must be 'ar1' or 'white', got {correlation!r}")
+    if t is not None:
+        tt = _tensor(t, "t", g.dtype, g.device)
+        if tt.ndim < 1 or tt.shape[-1] != T:
+            raise ValueError(
+                f"t must have shape (T,) or (..., T) with T = {T}; got {tuple(tt.shape)}"
+            )
+        if not bool(torch.isfinite(tt).all()):
+            raise ValueError(f"t contains NaN or inf (first at sample {_first_bad(tt, -1)})")
+        dt = tt.diff(dim=-1)
+        if bool((dt <= 0).any()):
+            k = int(torch.nonzero((dt <= 0).reshape(-1, T - 1).any(0))[0, 0]) + 1
+            raise ValueError(
+                f"time stamps must be strictly increasing: t[{k}] <= t[{k - 1}] "
+                "(duplicated or out-of-order samples)"
+            )
+        if correlation == "ar1":
+            lo, hi = min(a, c), max(b, d)
+            w = dt[..., lo : hi - 1]
+            h = w.median()
+            if bool(((w - h).abs() > rate_tol * h).any()):
+                raise ValueError(
+                    "correlation='ar1' needs uniformly sampled windows: sample intervals vary "
+                    f"by more than {rate_tol:.0%} (resample the series, or use 'white')"
+                )
+    st = g[..., a:b, :]
+    bias = st.mean(-2)
+    x = st - bias[..., None, :]
+    ns, nc = b - a, d - c
+    var = x.square().sum(-2) / (ns - 1)
+    if correlation == "ar1":
+        den = x.square().sum(-2)
+        num = (x[..., 1:, :] * x[..., :-1, :]).sum(-2)
+        rho = torch.where(den > 0, num / den.clamp(min=torch.finfo(g.dtype).tiny), 0.0)
+        # the lag-1 estimate with the mean removed is biased low by ~(1 + 4 rho) / n (Kendall 1954)
+        rho = (rho + (1.0 + 4.0 * rho) / ns).clamp(-0.99, 0.999)
+    else:
+        rho = torch.zeros_like(var)
+    gap = c - b + 1 if b <= c else a - d + 1
+    cov = rho**gap * _geo_sum(rho, nc) * _geo_sum(rho, ns) / (nc * ns)
+    ratio = _ar1_mean_var(rho, nc) + _ar1_mean_var(rho, ns) - 2.0 * cov
+    samples = g[..., c:d, :] - bias[..., None, :]
+    return ResidualWindow(
+        tau_ext=samples.mean(-2),
+        bias=bias,
+        std=var.sqrt(),
+        sem=(var * ratio.clamp(min=0.0)).sqrt(),
+        rho=rho,
+        samples=samples,
+        steady=(a, b),
+        contact=(c, d),
+    )
+
+
 def arm_measurement_from_joint_data(
     robot: Any,
     t: Any,
@@ -524,7 +658,10 @@ def arm_measurement_from_joint_data(
     ``T_world_ee`` are taken at the contact window's mean joint vector. Windows are sample
     ranges ``(start, end)``; the steady window needs >= 2 samples. ``series`` keeps ``t``,
     ``wrench`` and ``gamma`` (raw), ``bias`` (wrench), ``tau_ext_std`` (per-joint residual std
-    on the steady window: a ``sigma_tau`` for the CPF), ``steady`` and ``contact``.
+    on the steady window: the paper's per-sample ``Sigma_m``), ``steady`` and ``contact``; with
+    disjoint windows and >= 3 steady samples also ``tau_ext_sem`` (the predicted noise std of
+    ``tau_ext``, the window mean: the ``sigma_tau`` for the CPF, see :func:`window_residual`)
+    and ``tau_ext_rho`` (the fitted lag-1 noise autocorrelation).
     ``obj`` is the grasped object (any object, or None when nothing is held).
     """
     from .events import ArmMeasurement
@@ -546,6 +683,10 @@ def arm_measurement_from_joint_data(
     tau_bias = gamma[a:b].mean(0)
     tau_evt = (gamma[c:d] - tau_bias).mean(0)
     tau_std = ((gamma[a:b] - tau_bias) ** 2).sum(0).div(b - a - 1).sqrt()
+    extra = {}
+    if b - a >= 3 and (b <= c or d <= a):
+        rw = window_residual(gamma, (a, b), (c, d))
+        extra = {"tau_ext_sem": rw.sem, "tau_ext_rho": rw.rho}
     T_wb = (
         torch.eye(4, dtype=gamma.dtype)
         if T_world_base is None
@@ -569,5 +710,6 @@ def arm_measurement_from_joint_data(
             "bias": bias,
             "steady": torch.tensor([a, b]),
             "contact": torch.tensor([c, d]),
+            **extra,
         },
     )

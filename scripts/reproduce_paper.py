@@ -332,6 +332,9 @@ def main(argv: list[str] | None = None) -> int:
     abl = evaluate.eval_ablation(
         trials, args.seed, quiet=False, plot_dir=figdir, figures=figs, **ov
     )
+    _log(f"ablation with the paper's protocol (truth at the nominal grasp), {trials} trials")
+    abl_nom = evaluate.eval_ablation(trials, args.seed, quiet=False, truth="nominal", **ov)
+    (jdir / "ablation_nominal.json").write_text(json.dumps(abl_nom, indent=1))
     _log("penetration diagnostic (N_PP of every scored pair)")
     pen = penetration_diagnostic(trials, args.seed, ov)
     timing["ablation"] = time.perf_counter() - t0
@@ -379,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
         "figures": figs,
     }
     (jdir / "meta.json").write_text(json.dumps(meta, indent=1))
-    (docs / "results.md").write_text(_markdown(meta, docs, cpf, abl, sweep, bench, pen))
+    (docs / "results.md").write_text(_markdown(meta, docs, cpf, abl, sweep, bench, pen, abl_nom))
     _log(f"wrote {docs / 'results.md'} in {timing['total']:.0f} s")
     return 0
 
@@ -430,7 +433,8 @@ def render(jdir: Path, docs: Path) -> int:
         bench["scaling_figure"] = str(
             viz.plot_scaling(bench["scaling"], figdir / "bench_scaling.png")
         )
-    (docs / "results.md").write_text(_markdown(meta, docs, cpf, abl, sweep, bench, pen))
+    abl_nom = load("ablation_nominal")
+    (docs / "results.md").write_text(_markdown(meta, docs, cpf, abl, sweep, bench, pen, abl_nom))
     _log(f"re-rendered {docs / 'results.md'} from {jdir}")
     return 0
 
@@ -467,7 +471,9 @@ def _rel(p: str | Path, docs: Path) -> str:
     return os.path.relpath(Path(p), docs).replace(os.sep, "/")
 
 
-def _markdown(meta: dict[str, Any], docs: Path, cpf, abl, sweep, bench, pen=None) -> str:
+def _markdown(
+    meta: dict[str, Any], docs: Path, cpf, abl, sweep, bench, pen=None, abl_nom=None
+) -> str:
     trials, sweep_trials, ov = meta["trials"], meta["sweep_trials"], meta["overrides"]
     threads, load0, timing, figs = meta["threads"], meta["loadavg"], meta["timing"], meta["figures"]
     seed = meta["seed"]
@@ -607,6 +613,32 @@ def _markdown(meta: dict[str, Any], docs: Path, cpf, abl, sweep, bench, pen=None
         )
         L.append("")
         L.append(f"![pose samples]({_rel(figs['pose_samples'], docs)})")
+        L.append("")
+    if abl_nom:
+        nom = next(r for r in abl_nom if r["losses"] == ["L_P", "L_C", "L_F"])
+        base = next(r for r in abl_nom if r["losses"] == ["L_P"])
+        L.append("## The paper's protocol: one fixed true grasp at the centre of the box")
+        L.append("")
+        L.append(
+            "The paper's ground truth was the same crosshair grasp in every trial, with the "
+            "random initial box centred on it. `--truth nominal` does the same on the "
+            "simulator (the tool at its nominal grasp, the poker within its mounting "
+            f"calibration; same {nom['trials']} contacts' seed, same initialisation); every "
+            "ablation row of it:"
+        )
+        L.append("")
+        L.append(_table(abl_nom, [("Losses", lambda r: ", ".join(r["losses"]))]))
+        L.append("")
+        L.append(
+            f"With all three losses E_agg is {nom['e_agg']:.2f} against the paper's 3.20 on "
+            f"the robot, against {full['e_agg']:.2f} with true poses spread over the box. "
+            "This protocol favours any estimate drawn towards the box centre: the L_P row "
+            "(L_P is inert here, see below, so its score is constant and the kept pairs are "
+            "the pose noise model's random walk from the initial box) already reaches "
+            f"E_agg {base['e_agg']:.2f}; the losses' contribution is the gap between the two "
+            "rows. The box protocol (the rest of this page) has no such help, which is why it "
+            "is the library's default."
+        )
         L.append("")
     # ablation
     L.append("## Ablation over L_P, L_C, L_F")

@@ -152,3 +152,20 @@ def test_missing_module_and_checkpoint_errors(capsys):
         evaluate._lazy("no_such_module_xyz", "f", command="eval x")
     assert main(["eval", "prior", "--trials", "1"]) == 2
     assert "--checkpoint" in capsys.readouterr().err
+
+
+def test_truth_protocols_place_the_grasps():
+    """--truth nominal (the paper's protocol) puts the tool at its nominal grasp in every trial
+    and the poker within its mounting calibration; --truth box spreads them over the box."""
+    box = evaluate._sample(3, 5, "wrench", "poker", quiet=True, truth="box")
+    nom = evaluate._sample(3, 5, "wrench", "poker", quiet=True, truth="nominal")
+    for ev, expect_at_nominal in ((nom, True), (box, False)):
+        for k, tol in (("tool", 1e-12), ("poker", 0.003)):
+            T_nom = torch.as_tensor(getattr(ev, k).object.T_ee_obj_nominal).to(torch.float64)
+            off = (ev.truth.T_ee_obj[k][:, :3, 3] - T_nom[:3, 3]).norm(dim=-1)
+            if expect_at_nominal:
+                assert float(off.max()) < tol, (k, off)
+            elif k == "tool":
+                assert float(off.min()) > 1e-3
+    with pytest.raises(ValueError, match="truth"):
+        evaluate._sample(1, 0, "wrench", "poker", quiet=True, truth="centre")

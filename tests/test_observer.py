@@ -15,6 +15,7 @@ from scope_torch.observer import (
     first_order_response,
     measurement_from_joint_data,
     simulate_contact_trajectory,
+    window_residual,
 )
 
 D = torch.float64
@@ -174,6 +175,11 @@ def test_ee_wrench_from_observer(panda):
     assert torch.allclose(m.wrench[:3], f_e, atol=0.05)
     assert m.wrench_cov.shape == (6, 6) and bool((torch.diagonal(m.wrench_cov) > 0).all())
     assert torch.allclose(m.T_world_ee, panda.forward_kinematics(tr.q[200:].mean(0)))
+    rw = window_residual(m.series["gamma"], (0, 50), (200, 301))
+    assert torch.equal(m.series["tau_ext_sem"], rw.sem) and torch.equal(
+        rw.std, m.series["tau_ext_std"]
+    )
+    assert torch.allclose(m.tau_ext, rw.tau_ext)
     with pytest.raises(ValueError, match="window"):
         arm_measurement_from_joint_data(
             panda, tr.t, tr.q, tr.qd, tr.tau_motor, None, steady=(0, 50), contact=(200, 999)
@@ -213,3 +219,93 @@ def test_bad_inputs(panda, traj):
         )
     # a single sample is valid: gamma = 0
     assert float(obs.run(t[:1], q[:1], qd[:1], tau[:1]).abs().max()) == 0.0
+
+
+SIG = torch.tensor([0.18, 0.15, 0.15, 0.12, 0.03, 0.03, 0.03], dtype=D)
+STEADY, CONTACT = (0, 300), (350, 450)
+
+
+def test_window_mean_noise_matches_prediction_white():
+    """White per-sample noise (the simulator's holding arm): the bias-corrected contact-window
+    mean has std sigma * sqrt(1/n_contact + 1/n_steady), and window_residual predicts it from
+    the steady window alone. 3000 independent windows: the relative standard error of an
+    estimated std is 1/sqrt(2 * 3000) = 1.3 %, the tolerance 5 % (a prediction without the
+    bias term, sqrt(1/100), is 13 % low and fails)."""
+    g = torch.Generator().manual_seed(11)
+    M = 3000
+    tau = torch.tensor([2.0, -1.5, 1.0, 0.5, 0.2, -0.1, 0.05], dtype=D)
+    bias = 0.4 * torch.randn(M, 1, 7, generator=g, dtype=D)
+    prof = torch.zeros(450, 1, dtype=D)
+    prof[CONTACT[0] :] = 1.0
+    series = bias + prof * tau + SIG * torch.randn(M, 450, 7, generator=g, dtype=D)
+    t = torch.arange(450, dtype=D) * 1e-3
+    want = SIG * math.sqrt(1 / 100 + 1 / 300)
+    for corr in ("white", "ar1"):
+        rw = window_residual(series, STEADY, CONTACT, t=t, correlation=corr)
+        err = rw.tau_ext - tau
+        assert float((err.mean(0) / want).abs().max()) < 4 / math.sqrt(M)  # unbiased
+        emp = err.std(0)
+        assert float((emp / want - 1).abs().max()) < 0.05, (corr, emp / want)
+        assert float((rw.sem.square().mean(0).sqrt() / want - 1).abs().max()) < 0.05
+        assert float((rw.std.square().mean(0).sqrt() / SIG - 1).abs().max()) < 0.02
+        assert rw.samples.shape == (M, 100, 7)
+        assert torch.allclose(rw.samples.mean(-2), rw.tau_ext)
+    assert float(rw.rho.mean().abs()) < 0.01
+
+
+def test_window_mean_noise_through_observer_lag(panda):
+    """White joint-torque noise through the observer (K_I = 50 /s, 1 kHz) is correlated
+    (about 20 samples): the window mean's std is ~6x what the white formula would predict
+    from the (smaller) per-sample std; the AR(1) model predicts it within 8 %."""
+    g = torch.Generator().manual_seed(12)
+    M, W, T = 2000, 200, 450
+    t = torch.arange(W + T, dtype=D) * 1e-3
+    z = torch.zeros(M, W + T, 7, dtype=D)
+    noise = SIG * torch.randn(M, W + T, 7, generator=g, dtype=D)
+    gam = ResidualObserver(panda, K).run_terms(t, z, noise, z)[:, W:]  # stationary part
+    rw = window_residual(gam, STEADY, CONTACT, t=t[W:])
+    emp = rw.tau_ext.std(0)
+    pred = rw.sem.square().mean(0).sqrt()
+    assert float((pred / emp - 1).abs().max()) < 0.08, pred / emp
+    pole = (1 - 0.5 * K * 1e-3) / (1 + 0.5 * K * 1e-3)
+    assert abs(float(rw.rho.mean()) - pole) < 0.01
+    white = window_residual(gam, STEADY, CONTACT, correlation="white").sem.mean(0)
+    assert float((emp / white).min()) > 4.0
+    # the window mean of the lagged noise keeps (about) the raw white noise's mean std
+    assert float((emp / (SIG * math.sqrt(1 / 100 + 1 / 300)) - 1).abs().max()) < 0.15
+
+
+def test_window_residual_bad_inputs():
+    x = torch.randn(2, 450, 7, dtype=D)
+    t = torch.arange(450, dtype=D) * 1e-3
+    bad = x.clone()
+    bad[1, 37, 2] = float("nan")
+    with pytest.raises(ValueError, match="gamma contains NaN.*sample 37"):
+        window_residual(bad, STEADY, CONTACT)
+    with pytest.raises(ValueError, match="must not overlap"):
+        window_residual(x, (0, 300), (250, 400))
+    with pytest.raises(ValueError, match="at least 3 samples"):
+        window_residual(x, (0, 2), CONTACT)
+    with pytest.raises(ValueError, match="contact window"):
+        window_residual(x, STEADY, (350, 451))
+    with pytest.raises(ValueError, match=r"\(\.\.\., T, n\)"):
+        window_residual(x[0, :, 0], STEADY, CONTACT)
+    with pytest.raises(ValueError, match="correlation"):
+        window_residual(x, STEADY, CONTACT, correlation="ar2")
+    t_bad = t.clone()
+    t_bad[100] = t_bad[99]
+    with pytest.raises(ValueError, match=r"strictly increasing: t\[100\]"):
+        window_residual(x, STEADY, CONTACT, t=t_bad)
+    with pytest.raises(ValueError, match="T = 450"):
+        window_residual(x, STEADY, CONTACT, t=t[:-1])
+    t_nan = t.clone()
+    t_nan[5] = float("nan")
+    with pytest.raises(ValueError, match="t contains NaN.*sample 5"):
+        window_residual(x, STEADY, CONTACT, t=t_nan)
+    t_gap = torch.cat([t[:200], t[200:] + 0.01])  # a 10 ms gap: not uniformly sampled
+    with pytest.raises(ValueError, match="uniformly sampled"):
+        window_residual(x, STEADY, CONTACT, t=t_gap)
+    window_residual(x, STEADY, CONTACT, t=t_gap, correlation="white")  # fine without AR(1)
+    # steady after contact (the release) is allowed
+    rw = window_residual(x, (300, 450), (0, 200))
+    assert rw.tau_ext.shape == (2, 7) and bool((rw.sem > 0).all())
