@@ -14,7 +14,14 @@ log-likelihood is ``spread * QP / qp_scale`` (the authors' defaults: -0.5 and 10
 Particles live on the object's surface samples (indices into ``obj.surface_points``), so the
 motion model does not depend on the pose hypothesis: a uniform step in a +-5 mm box, then a snap to
 the nearest surface sample. Pose hypotheses only enter through the measurement model, which is
-what lets SCOPE filter every pose particle of every trial in one call.
+what lets SCOPE filter every pose particle of every trial in one call. It also means a
+particle's cost is a function of (sample, hypothesis) only: with ``CPFConfig.evaluate`` "table"
+(the default "auto" picks it for regions up to ``TABLE_RATIO * n_particles * n_steps``
+samples) every region sample is scored once per hypothesis, in the object frame where its
+wrench basis is a constant (two matrix products per hypothesis and one closed-form cone
+selection, :func:`scope_torch.nnls.cone_nnls_gram`), and the ``n_steps`` filter steps look the
+costs up. ``CPFGrasp.run_many`` runs several objects' filters in lock-step (SCOPE's poker and
+tool), so each step is one set of tensor ops for both.
 """
 
 from __future__ import annotations
