@@ -476,7 +476,8 @@ def _cost_table(
         Xs.append(torch.cat((M6, cc), 0).reshape(9, H * sz))
         c0s.append((wo * Ww).sum(-1)[:, None].expand(H, sz).reshape(-1))
         blocks.append(sz)
-    _, _, cost = cone_nnls_gram(torch.cat(Xs, 1), torch.cat(c0s), edges)
+    sel = torch.float32 if T.dtype == torch.float64 else None  # see cone_nnls_gram
+    _, _, cost = cone_nnls_gram(torch.cat(Xs, 1), torch.cat(c0s), edges, select_dtype=sel)
     parts = cost.split([H * sz for sz in blocks])
     return torch.cat([p.reshape(H, sz) for p, sz in zip(parts, blocks, strict=True)], 1).reshape(
         *batch, -1
@@ -620,6 +621,16 @@ class CPFGrasp:
             return [self._filter([p], [d])[0] for p, d in zip(parts, draws, strict=True)]
         return self._filter(parts, draws)
 
+    def _edges(self, dtype: torch.dtype, device: Any) -> torch.Tensor:
+        """The cone's edges, one tensor per dtype/device and config (so that the NNLS's cached
+        cone constants are reused across runs)."""
+        c = self.config
+        key = (c.mu, c.n_edges, dtype, str(device))
+        cache = self.__dict__.setdefault("_edge_cache", {})
+        if key not in cache:
+            cache[key] = friction_cone_edges(c.mu, c.n_edges, dtype=dtype, device=device)
+        return cache[key]
+
     def _use_table(self, sizes: list[int]) -> bool:
         c = self.config
         if c.evaluate == "table":
@@ -641,7 +652,7 @@ class CPFGrasp:
         pts, _, frames, gidx = _tables_as(tab, dtype, device)
         snapper: _MultiSnapper = tab["snapper"]
         sizes, starts = tab["sizes"], tab["starts"]
-        edges = friction_cone_edges(c.mu, c.n_edges, dtype=dtype, device=device)
+        edges = self._edges(dtype, device)
 
         # per-object measurement tensors stacked on the object axis: (*batch, n_obj, ...)
         ws, weights, T_wes = [], [], []
