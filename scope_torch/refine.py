@@ -30,7 +30,19 @@ contact particles coincide, the forces are equal and opposite and the objects do
 It removes the jitter the pose noise model leaves on the kept pairs and the violations that
 the discrete search did not resolve. It cannot resolve what a single contact leaves ambiguous
 (poses that slide or turn the tool about the contact keep every loss at zero); along that
-direction the gradients vanish and the estimate stays where the filter left it.
+direction the gradients vanish. Measured on simulated trials, that ambiguity is most of the
+refined estimate's error: the kept pairs sit close together at some point of the family, and
+even the best of them is hardly better than their mean.
+
+**Family mean** (``family_samples > 0``, in the last iteration only): since the prior is
+uniform in the box, the posterior given the contact is uniform on that family (cut by the box,
+grasp validity, the friction cone and no overlap), and its mean has a smaller expected error
+than any one point of it. :func:`family_means` replaces each kept pair by the mean of
+``family_samples`` poses of its contact family per object (turned about and slid along the
+pair's own contact point, quasi-random, checked) and, with ``family_mass``, multiplies the
+pair weights by the family's sampled volume (the pair's marginal likelihood). The kept pairs
+of the last iteration are then these means, not points of the family; their contact beliefs
+stay those of the refined pairs.
 """
 
 from __future__ import annotations
@@ -58,6 +70,7 @@ __all__ = [
     "pair_objective",
     "refine_pairs",
     "refine_kept",
+    "family_means",
     "eval_refine",
     "format_refine",
 ]
@@ -70,9 +83,10 @@ REFINE_TERMS = ("penetration", "contact", "force", "cpf")
 class RefineConfig:
     """Switch and parameters of the gradient refinement (``ScopeConfig(refine=RefineConfig())``).
 
-    The defaults (every iteration, 10 Adam steps on all kept pairs, all four terms, CPF weight
-    0.2, reweighting 5) are the best of a small sweep on simulated trials (seeds 0-5); the
-    paper's-losses-only variant is ``RefineConfig(terms=("penetration", "contact", "force"))``.
+    The defaults (every iteration, 3 Adam steps of 0.6 on all kept pairs, all four terms, CPF
+    weight 0.2, reweighting 5, a 64-pose family mean in the last iteration) are the best of a
+    small sweep on simulated trials (seeds 100-103); the paper's-losses-only variant is
+    ``RefineConfig(terms=("penetration", "contact", "force"))``.
 
     Attributes:
         steps: gradient steps per refinement (0: score only, nothing moves).
@@ -99,10 +113,19 @@ class RefineConfig:
             with ``J`` their refinement objective after refinement (pairs beyond ``top_k`` are
             scored unmoved), so the estimate and the resampling favour the pairs that satisfy
             the smooth losses best; 0 keeps SCOPE's pair weights.
+        family_samples: poses per object and pair averaged by the family mean in the last
+            iteration (:func:`family_means`); 0: off, the estimate is the refined pairs' mean.
+        family_tol: a family pose must put its surface within this of the contact point (m);
+            the poker's contact must also lie within twice this of its contact region.
+        family_pen_tol: deepest allowed overlap of a family pose with the pair's other object
+            (m, poker surface points inside the tool).
+        family_mass: multiply the pair weights by their families' sampled volume.
+        family_seed: seed of the scrambled Sobol points of the family (the family uses no
+            random numbers of SCOPE's generator).
     """
 
-    steps: int = 10
-    lr: float = 0.3
+    steps: int = 3
+    lr: float = 0.6
     top_k: int | None = None
     when: str = "every"
     terms: tuple[str, ...] = REFINE_TERMS
@@ -117,6 +140,11 @@ class RefineConfig:
     objects: tuple[str, ...] = OBJECTS
     penetration_points: int | None = 256
     reweight: float = 5.0
+    family_samples: int = 64
+    family_tol: float = 0.001
+    family_pen_tol: float = 0.001
+    family_mass: bool = True
+    family_seed: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0:
@@ -161,6 +189,13 @@ class RefineConfig:
             )
         if self.penetration_points is not None and self.penetration_points < 1:
             raise ValueError("RefineConfig.penetration_points must be None or >= 1")
+        fs = self.family_samples
+        if isinstance(fs, bool) or not isinstance(fs, int) or fs < 0:
+            raise ValueError(f"RefineConfig.family_samples must be an integer >= 0, got {fs!r}")
+        for name in ("family_tol", "family_pen_tol"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"RefineConfig.{name} must be a finite number > 0, got {v!r}")
 
 
 @dataclass
@@ -211,7 +246,9 @@ class RefineResult:
         terms_before, terms_after: the objective's terms (unweighted) at both.
         beliefs: {"poker": ContactBelief, "tool": ...} re-fitted at the accepted poses.
         trace: ``(steps + 1, *B, K)`` objective of every iterate.
-        elapsed_s: wall time.
+        elapsed_s: wall time (with the family mean, where it ran).
+        family_accepted: {"poker", "tool"} (*B, K) accepted family poses per pair (the parent
+            included), where the family mean ran; else None.
     """
 
     xzt: dict[str, torch.Tensor]
@@ -223,6 +260,7 @@ class RefineResult:
     beliefs: dict[str, ContactBelief]
     trace: torch.Tensor
     elapsed_s: float = 0.0
+    family_accepted: dict[str, torch.Tensor] | None = None
 
 
 # ------------------------------------------------------------------------------ the objective
@@ -405,6 +443,22 @@ def _subsample(pts: torch.Tensor, n: int | None) -> torch.Tensor:
     return pts
 
 
+def _where_belief(ok: torch.Tensor, a: ContactBelief, b: ContactBelief) -> ContactBelief:
+    """Pair-wise choice between two beliefs of the same particles: ``a`` where ``ok (*B, K)``."""
+
+    def pick(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return torch.where(ok.reshape(*ok.shape, *([1] * (x.dim() - ok.dim()))), x, y)
+
+    fields = ("points_ee", "points_world", "forces_contact", "forces_ee", "forces_world")
+    return ContactBelief(
+        indices=a.indices,
+        points_obj=a.points_obj,
+        costs=pick(a.costs, b.costs),
+        log_weights=pick(a.log_weights, b.log_weights),
+        **{f: pick(getattr(a, f), getattr(b, f)) for f in fields},
+    )
+
+
 def refine_pairs(
     event: Any,
     xzt: dict[str, torch.Tensor],
@@ -441,26 +495,33 @@ def refine_pairs(
             out[k] = parent[k] + uu[..., i, :] * scale
         return out
 
-    J0 = terms0 = best_J = best_u = None
+    J0 = terms0 = best_J = best_u = best_terms = best_bel = None
     trace = []
     for step in range(rc.steps + 1):
         cur = poses(u)
-        if step < rc.steps:  # the objective of this iterate, with its gradient
-            J, terms = pair_objective(event, cur, contacts, sc, rc, pen_points)
-        else:
-            with torch.no_grad():
-                J, terms = pair_objective(event, cur, contacts, sc, rc, pen_points)
+        grad = step < rc.steps  # the objective of this iterate, with its gradient
+        with torch.set_grad_enabled(grad):
+            J, terms = pair_objective(event, cur, contacts, sc, rc, pen_points, with_beliefs=True)
         Jd = J.detach()
         trace.append(Jd)
+        bel = terms.pop("beliefs")
+        tdet = {t: v.detach() for t, v in terms.items()}
         if step == 0:  # the parent (u = 0)
-            J0, terms0 = Jd, {t: v.detach() for t, v in terms.items()}
-            best_J, best_u = Jd.clone(), torch.zeros_like(u.detach())
+            J0, terms0 = Jd, tdet
+            best_J, best_u, best_terms, best_bel = (
+                Jd.clone(),
+                torch.zeros_like(u.detach()),
+                tdet,
+                bel,
+            )
         else:
             with torch.no_grad():
                 ok = _pair_valid(event, cur, sc.grasp_tol) & torch.isfinite(Jd) & (Jd < best_J)
                 best_J = torch.where(ok, Jd, best_J)
                 best_u = torch.where(ok[..., None, None], u.detach(), best_u)
-        if step == rc.steps:
+                best_terms = {t: torch.where(ok, tdet[t], best_terms[t]) for t in tdet}
+                best_bel = {o: _where_belief(ok, bel[o], best_bel[o]) for o in OBJECTS}
+        if not grad:
             break
         opt.zero_grad(set_to_none=True)
         J.sum().backward()
@@ -469,14 +530,8 @@ def refine_pairs(
         opt.step()
     with torch.no_grad():
         acc = poses(best_u)
-        J1, terms1 = pair_objective(event, acc, contacts, sc, rc, pen_points, with_beliefs=True)
-        worse = J1 > J0  # cannot happen unless the objective is not deterministic: revert
-        if bool(worse.any()):
-            best_u = torch.where(worse[..., None, None], torch.zeros_like(best_u), best_u)
-            acc = poses(best_u)
-            J1, terms1 = pair_objective(event, acc, contacts, sc, rc, pen_points, with_beliefs=True)
+    J1, terms1, beliefs = best_J, best_terms, best_bel
     improved = J1 < J0
-    beliefs = terms1.pop("beliefs")
     return RefineResult(
         xzt={k: acc[k].detach() for k in OBJECTS},
         score_before=J0,
@@ -488,6 +543,196 @@ def refine_pairs(
         trace=torch.stack(trace),
         elapsed_s=time.perf_counter() - t0,
     )
+
+
+def _rot2(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """In-plane vectors ``v (..., 2)`` ([x, z] of E) rotated by ``R_y(a)``."""
+    c, s = a.cos(), a.sin()
+    return torch.stack((c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]), -1)
+
+
+def _family_samples(
+    event: Any,
+    k: str,
+    u0: torch.Tensor,
+    c_w: torch.Tensor,
+    f_w: torch.Tensor,
+    sc: Any,
+    rc: RefineConfig,
+    q: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Poses of object ``k`` on the contact family of each pair: its surface passes through the
+    pair's contact point ``c_w (*B, K, 3)`` (world) with an outward normal inside the friction
+    cone of the force ``f_w`` on the object, inside the prior box, grasp-valid, touching with
+    its contact region.
+
+    Candidates: the parent ``u0 (*B, K, 3)`` turned by ``alpha`` about the contact (the in-plane
+    axis through it) and slid by ``s`` along the turned surface tangent, ``(alpha, s)`` from the
+    unit square ``q (M, 2)`` scaled to ranges that contain every such pose of the box (a turn by
+    more than twice the cone's half-angle breaks the cone; the box bounds turn and slide); then
+    ``newton`` steps along the in-plane normal put the surface back onto the contact point.
+    Returns ``(u (*B, K, 1 + M, 3), ok (*B, K, 1 + M), T_ee_obj (..., 4, 4), log_range (*B, K))``
+    with the parent first (always accepted) and ``log_range`` the log area of the sampled
+    ``(alpha, s)`` rectangle.
+    """
+    m = getattr(event, k)
+    nb = len(event.batch_shape)
+    obj = m.object
+    dt = u0.dtype
+    nom = torch.as_tensor(obj.T_ee_obj_nominal).to(u0)
+    T_ew = geo.invert(_batch_view(m.T_world_ee.to(u0), nb, 1))  # (*B, 1, 4, 4)
+    c_e = geo.transform_points(T_ew, c_w[..., None, :])[..., 0, :]  # (*B, K, 3)
+    f_e = (T_ew[..., :3, :3] @ f_w[..., None])[..., 0]
+    T0 = geo.se2_to_matrix(u0) @ nom
+    c_o = geo.transform_points(geo.invert(T0), c_e[..., None, :])[..., 0, :]
+    _, g = obj.sdf(c_o)
+    n2 = (T0[..., :3, :3] @ g[..., None])[..., 0][..., [0, 2]]
+    n2 = n2 / n2.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    tangent = torch.stack((-n2[..., 1], n2[..., 0]), -1)  # (*B, K, 2)
+    half = torch.tensor(sc.init_box[k], dtype=dt, device=u0.device)
+    diag = 2 * half[:2].norm()
+    p = c_e[..., None, :][..., [0, 2]]  # (*B, K, 1, 2)
+    lever = (u0[..., None, :2] - p).norm(dim=-1).clamp(min=1e-9)  # (*B, K, 1)
+    a_max = min(2 * float(half[2]), 2 * math.atan(sc.mu))
+    A = (diag / lever).clamp(max=a_max)
+    q = q.to(u0)
+    alpha = (2 * q[:, 0] - 1) * A  # (*B, K, M)
+    slide = (2 * q[:, 1] - 1) * diag
+    t = (
+        p
+        + _rot2(alpha, u0[..., None, :2] - p)
+        + slide[..., None] * _rot2(alpha, tangent[..., None, :])
+    )
+    u = torch.cat((t, (u0[..., None, 2] + alpha)[..., None]), -1)
+    u = torch.cat((u0[..., None, :], u), -2)  # (*B, K, 1 + M, 3)
+    ce = c_e[..., None, None, :]  # (*B, K, 1, 1, 3)
+    for it in range(3):
+        T = geo.se2_to_matrix(u) @ nom
+        co = geo.transform_points(geo.invert(T), ce)[..., 0, :]
+        d, g = obj.sdf(co)
+        n_e = (T[..., :3, :3] @ g[..., None])[..., 0]
+        if it == 2:
+            break
+        nin = n_e[..., [0, 2]]
+        step = d[..., None] * nin / nin.square().sum(-1, keepdim=True).clamp(min=1e-6)
+        u = torch.cat((u[..., :2] + step, u[..., 2:]), -1)
+    cos = -(n_e * f_e[..., None, :]).sum(-1) / (
+        n_e.norm(dim=-1) * f_e.norm(dim=-1)[..., None]
+    ).clamp(min=1e-12)
+    ok = (d.abs() < rc.family_tol) & (cos >= math.cos(math.atan(sc.mu)))
+    ok = ok & ((u / half).abs() <= 1).all(-1)
+    width = m.gripper_width.to(u).reshape(*m.batch_shape, 1, 1)
+    ok = ok & grasp_valid(obj, T, width, sc.grasp_tol)
+    region = getattr(obj, "contact_region", None)
+    if sc.use_contact_region and region is not None and not bool(region.all()):
+        cp = torch.as_tensor(obj.contact_points).to(u)
+        near = (co[..., None, :] - cp).norm(dim=-1).amin(-1)
+        ok = ok & (near < 2 * rc.family_tol)
+    log_range = (2 * A[..., 0]).log() + (2 * diag).log()
+    return u, ok, T, log_range
+
+
+def _deepest(
+    obj: Any, T_rel: torch.Tensor, pts: torch.Tensor, mask: torch.Tensor, chunk: int = 16
+) -> torch.Tensor:
+    """``(...)`` depth (m, >= 0) of the deepest of ``pts (P, 3)`` placed by ``T_rel (..., 4, 4)``
+    inside ``obj``, for the placements where ``mask (...)`` (0 elsewhere).
+
+    Only what can be inside is looked up: the points are cut into chunks along their principal
+    axis, a chunk is placed only if its bounding sphere meets the object's bounding box, and
+    only its points inside the box are passed to the SDF (a point outside the box is outside
+    the mesh).
+    """
+    P = pts.shape[0]
+    axis = torch.linalg.svd(pts - pts.mean(0), full_matrices=False).Vh[0]
+    order = (pts @ axis).argsort()
+    n_chunks = -(-P // chunk)
+    order = torch.cat((order, order[-1:].expand(n_chunks * chunk - P)))
+    groups = pts[order].reshape(n_chunks, chunk, 3)
+    centre = groups.mean(1)  # (G, 3)
+    radius = (groups - centre[:, None]).norm(dim=-1).amax(1)  # (G,)
+    lo, hi = obj.bounds[0].to(pts), obj.bounds[1].to(pts)
+    shape = mask.shape
+    T_flat = T_rel.expand(*shape, 4, 4).reshape(-1, 4, 4)
+    c = geo.transform_points(T_flat, centre)  # (S, G, 3)
+    gap = (torch.maximum(lo - c, c - hi).clamp(min=0)).norm(dim=-1)  # sphere centre to box
+    near = (gap < radius) & mask.reshape(-1, 1)
+    depth = torch.zeros(T_flat.shape[0], dtype=pts.dtype, device=pts.device)
+    si, gi = near.nonzero(as_tuple=True)
+    if si.numel():
+        p = geo.transform_points(T_flat[si], groups[gi])  # (n, chunk, 3)
+        inside = ((p > lo) & (p < hi)).all(-1)
+        if bool(inside.any()):
+            d, _ = obj.sdf(p[inside], compute_grad=False)
+            dd = torch.zeros(inside.shape, dtype=pts.dtype, device=pts.device)
+            dd[inside] = (-d).clamp(min=0)
+            depth = depth.scatter_reduce(0, si, dd.amax(-1), reduce="amax")
+    return depth.reshape(shape)
+
+
+def family_means(
+    event: Any,
+    xzt: dict[str, torch.Tensor],
+    beliefs: dict[str, ContactBelief],
+    scope_config: Any,
+    refine_config: RefineConfig | None = None,
+    pen_points: torch.Tensor | None = None,
+) -> tuple[dict[str, torch.Tensor], torch.Tensor, dict[str, torch.Tensor]]:
+    """The mean pose of each object over the contact family of each pair ``xzt[k] (*B, K, 3)``.
+
+    One contact leaves a two-parameter family of tool poses (turn about the contact, slide
+    along the surface) and a smaller one of poker poses on which every loss vanishes; with the
+    uniform prior box the posterior is uniform on the family (within the box, grasp validity,
+    the friction cone and no overlap with the pair's other object), so its mean, not the point
+    where the filter stopped, is the estimate with the least expected error. Per pair and
+    object, ``rc.family_samples`` poses of that family (see :func:`_family_samples`) around the
+    pair's own weighted contact point and force (its beliefs), checked for overlap with the
+    other object of the pair (deepest poker point inside the tool > ``family_pen_tol``), are
+    averaged (SE(2) mean; the parent is always one of them).
+
+    Returns ``(means {"poker", "tool"} (*B, K, 3), log_volume (*B, K), accepted {k: (*B, K)})``:
+    ``log_volume`` is the log of the family's sampled volume of both objects (accepted
+    fraction x sampled range), the pair's marginal likelihood up to a constant.
+    """
+    from .scope import se2_weighted_mean
+
+    rc = refine_config or RefineConfig()
+    sc = scope_config
+    nb = len(event.batch_shape)
+    ref = xzt["poker"]
+    if pen_points is None:
+        pen_points = torch.as_tensor(event.poker.object.surface_points)
+    pen = _subsample(pen_points.detach().to(ref), rc.penetration_points)
+    eng = torch.quasirandom.SobolEngine(2, scramble=True, seed=rc.family_seed)
+    q = eng.draw(rc.family_samples, dtype=torch.float64).to(ref)
+    samples, oks, Ts = {}, {}, {}
+    log_vol = torch.zeros_like(ref[..., 0])
+    for k in OBJECTS:
+        b = beliefs[k]
+        c_w = b.mean_point().to(ref)
+        f_w = (b.weights[..., None] * b.forces_world).sum(-2).to(ref)
+        samples[k], oks[k], Ts[k], lr = _family_samples(event, k, xzt[k], c_w, f_w, sc, rc, q)
+        log_vol = log_vol + lr
+    # overlap with the other object of the pair, at its own (parent) pose
+    T_we = {k: _batch_view(getattr(event, k).T_world_ee.to(ref), nb, 1) for k in OBJECTS}
+    T_w0 = {k: T_we[k] @ Ts[k][..., 0, :, :] for k in OBJECTS}  # (*B, K, 4, 4) parents
+    T_rel = {
+        "poker": geo.invert(T_w0["tool"])[..., None, :, :]
+        @ (T_we["poker"][..., None, :, :] @ Ts["poker"]),
+        "tool": geo.invert(T_we["tool"][..., None, :, :] @ Ts["tool"])
+        @ T_w0["poker"][..., None, :, :],
+    }
+    for k in OBJECTS:
+        deep = _deepest(event.tool.object, T_rel[k], pen, oks[k])
+        oks[k] = oks[k] & (deep < rc.family_pen_tol)
+        oks[k][..., 0] = True
+    means, accepted = {}, {}
+    for k in OBJECTS:
+        w = oks[k].to(ref)
+        accepted[k] = w.sum(-1)
+        means[k] = se2_weighted_mean(samples[k], w)
+        log_vol = log_vol + (accepted[k] / w.shape[-1]).log()
+    return means, log_vol, accepted
 
 
 def _take(t: torch.Tensor, nb: int, k: int) -> torch.Tensor:
@@ -526,6 +771,7 @@ def refine_kept(
     log_weights: torch.Tensor,
     scope_config: Any,
     pen_points: torch.Tensor | None = None,
+    final: bool | None = None,
 ) -> tuple[dict[str, torch.Tensor], dict[str, ContactBelief], torch.Tensor, RefineResult]:
     """SCOPE's hook: refine the best ``top_k`` of an iteration's kept pairs (sorted best first).
 
@@ -534,10 +780,15 @@ def refine_kept(
         kept_beliefs: the kept pairs' CPF beliefs (batch ``(*B, n)``).
         log_weights: ``(*B, n)`` the kept pairs' normalised log-weights.
         scope_config: the ScopeConfig; its ``refine`` is the RefineConfig used.
+        final: whether this is SCOPE's last iteration (the family mean runs only there);
+            SCOPE passes it. None: True with ``when="last"`` (only the last iteration is
+            refined), False with ``when="every"``.
     Returns:
         ``(xzt, beliefs, log_weights, result)``: the kept set with its first ``top_k`` pairs
-        replaced by their accepted poses and re-fitted beliefs, the pair log-weights
-        (unchanged unless ``reweight > 0``), and the :class:`RefineResult` of the refined pairs.
+        replaced by their accepted poses and re-fitted beliefs (in the final call with
+        ``family_samples > 0``: every pair replaced by its family mean, see
+        :func:`family_means`), the pair log-weights (unchanged unless ``reweight > 0`` or
+        ``family_mass``), and the :class:`RefineResult` of the refined pairs.
     """
     rc = scope_config.refine
     nb = len(event.batch_shape)
@@ -573,6 +824,16 @@ def refine_kept(
                 )
             J = torch.cat((J, J_rest), nb)
         log_weights = normalize_log_weights(log_weights - rc.reweight * J.to(log_weights))
+    if final is None:
+        final = rc.when == "last"
+    if final and rc.family_samples > 0:
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            xzt, log_vol, acc = family_means(event, xzt, bel, scope_config, rc, pen_points)
+        if rc.family_mass:
+            log_weights = normalize_log_weights(log_weights + log_vol.to(log_weights))
+        res.family_accepted = acc
+        res.elapsed_s += time.perf_counter() - t0
     return xzt, bel, log_weights, res
 
 
@@ -615,10 +876,29 @@ def eval_refine(
         ("base", ScopeConfig(**scope_overrides)),
         ("refined", ScopeConfig(refine=rc, **scope_overrides)),
     ] * repeats
+    module = sys.modules[__name__]
+    hook = module.refine_kept
+    spent: list[float] = []
+
+    def timed_hook(*args: Any, **kwargs: Any) -> Any:
+        t_call = time.perf_counter()
+        try:
+            return hook(*args, **kwargs)
+        finally:
+            spent.append(time.perf_counter() - t_call)
+
+    refine_s = []
     for name, cfg in runs:
-        t = time.perf_counter()
-        res = Scope(cfg).run_batch(events, seed=seed)
-        el = time.perf_counter() - t
+        spent.clear()
+        module.refine_kept = timed_hook  # SCOPE looks the hook up at each call
+        try:
+            t = time.perf_counter()
+            res = Scope(cfg).run_batch(events, seed=seed)
+            el = time.perf_counter() - t
+        finally:
+            module.refine_kept = hook
+        if name == "refined":
+            refine_s.append(sum(spent))
         if name in out:
             out[name]["elapsed_s"] = min(out[name]["elapsed_s"], el)
             out[name]["elapsed_all_s"].append(el)
@@ -638,6 +918,8 @@ def eval_refine(
         if not quiet:
             print(f"{name}: E_agg {row['e_agg']:.3f} in {el:.1f} s", file=sys.stderr)
     out["time_ratio"] = out["refined"]["elapsed_s"] / max(out["base"]["elapsed_s"], 1e-12)
+    out["refine_s"] = min(refine_s)  # wall time inside refine_kept, fastest repeat
+    out["refine_s_per_trial"] = out["refine_s"] / max(int(trials), 1)
     out["e_agg_ratio"] = out["refined"]["e_agg"] / max(out["base"]["e_agg"], 1e-12)
     out["refine_config"] = {
         k: (list(v) if isinstance(v, tuple) else v) for k, v in rc.__dict__.items()
@@ -664,6 +946,11 @@ def format_refine(res: dict[str, Any]) -> str:
         f"E_agg ratio {res['refined']['e_agg'] / max(res['base']['e_agg'], 1e-12):.3f} "
         f"(goal <= 0.7); time ratio {res['time_ratio']:.2f} (goal <= 2)"
     )
+    if "refine_s_per_trial" in res:
+        lines.append(
+            f"time in the refinement: {res['refine_s']:.2f} s "
+            f"({res['refine_s_per_trial']:.3f} s per trial)"
+        )
     if "refine_score_before" in res:
         lines.append(
             f"refinement objective of the refined pairs: {res['refine_score_before']:.4g} -> "

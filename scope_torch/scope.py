@@ -500,6 +500,7 @@ class Scope:
                     log_w,
                     c,
                     pen_pts,
+                    final=_it == c.n_os - 1,
                 )
                 for k in OBJECTS:
                     hist[f"xzt_{k}"] = rx[k]

@@ -11,10 +11,14 @@ from scope_torch import sim
 from scope_torch.refine import (
     PairContacts,
     RefineConfig,
+    _deepest,
+    _family_samples,
     eval_refine,
+    family_means,
     format_refine,
     pair_objective,
     pair_terms,
+    refine_kept,
     refine_pairs,
 )
 from scope_torch.scope import Scope, ScopeConfig
@@ -160,7 +164,9 @@ def test_scope_hook(events, base_result):
     consumes no random numbers); refined runs record before/after scores, never worse."""
     base = base_result
     for when in ("last", "every"):
-        cfg = ScopeConfig(refine=RefineConfig(steps=0, when=when, reweight=0.0), **SMALL)
+        cfg = ScopeConfig(
+            refine=RefineConfig(steps=0, when=when, reweight=0.0, family_samples=0), **SMALL
+        )
         same = Scope(cfg).run_batch(events, seed=0)
         for k in ("poker", "tool"):
             assert torch.equal(same.poses[k].xzt, base.poses[k].xzt)
@@ -183,6 +189,99 @@ def test_scope_hook(events, base_result):
             T = geo.se2_to_matrix(res.poses[k].xzt) @ res.nominal[k]
             assert torch.allclose(T, res.poses[k].T_ee_obj)
         res.to_dict()
+
+
+def test_family_samples_touch_the_contact(events, base_result):
+    """Every accepted family pose puts its surface through the pair's contact point, inside the
+    prior box, grasp-valid, normal within the friction cone; the parent is sample 0."""
+    res = base_result
+    cfg = res.config
+    rc = RefineConfig(family_samples=32)
+    q = torch.quasirandom.SobolEngine(2, scramble=True, seed=0).draw(32, dtype=D)
+    for k in ("poker", "tool"):
+        b = res.contacts[k]
+        c_w = b.mean_point()
+        f_w = (b.weights[..., None] * b.forces_world).sum(-2)
+        u0 = res.poses[k].xzt
+        u, ok, T, log_range = _family_samples(events, k, u0, c_w, f_w, cfg, rc, q)
+        assert u.shape == (2, cfg.n_opp, 33, 3) and ok.shape == (2, cfg.n_opp, 33)
+        assert torch.isfinite(log_range).all()
+        assert bool(ok.any())
+        m = getattr(events, k)
+        c_e = geo.transform_points(geo.invert(m.T_world_ee)[:, None], c_w[..., None, :])
+        c_o = geo.transform_points(geo.invert(T), c_e[..., None, :, :])[..., 0, :]
+        d, _ = m.object.sdf(c_o)
+        assert bool((d[ok].abs() < rc.family_tol).all())
+        half = torch.tensor(cfg.init_box[k], dtype=D)
+        assert bool(((u[ok] / half).abs() <= 1).all())
+        T_chk = geo.se2_to_matrix(u) @ m.object.T_ee_obj_nominal.to(D)
+        assert torch.allclose(T_chk, T)
+        # the parent moved at most the Newton correction of its own contact point
+        assert float((u[..., 0, :2] - u0[..., :2]).abs().max()) < 0.01
+
+
+def test_deepest_point_matches_brute_force(events):
+    """The culled penetration depth equals the SDF of every point (where the mask is set)."""
+    gen = torch.Generator().manual_seed(0)
+    pts = events.poker.object.surface_points.to(D)[::4]
+    tool = events.tool.object
+    xzt = (2 * torch.rand(3, 40, 3, dtype=D, generator=gen) - 1) * torch.tensor([0.06, 0.06, 1.0])
+    T = geo.se2_to_matrix(xzt)
+    T[..., :3, 3] += torch.tensor([0.0, 0.0, -0.05], dtype=D)  # the rod across the tool
+    mask = torch.rand(3, 40, generator=gen) < 0.8
+    got = _deepest(tool, T, pts, mask)
+    d, _ = tool.sdf(geo.transform_points(T, pts), compute_grad=False)
+    want = torch.where(mask, (-d).clamp(min=0).amax(-1), torch.zeros_like(got))
+    assert bool((want > 0).any()) and bool((want == 0).any())
+    assert torch.allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_family_mean_only_at_the_last_iteration(events):
+    """With when="every", the family average replaces the kept pairs only in the last iteration
+    (the filter runs on refined pairs, as without it); batched equals one trial at a time."""
+    rc0 = RefineConfig(steps=2, family_samples=0)
+    rc1 = RefineConfig(steps=2, family_samples=16)
+    r0 = Scope(ScopeConfig(refine=rc0, **SMALL)).run_batch(events, seed=0)
+    r1 = Scope(ScopeConfig(refine=rc1, **SMALL)).run_batch(events, seed=0)
+    for h0, h1 in zip(r0.history[:-1], r1.history[:-1], strict=True):
+        for k in ("poker", "tool"):
+            assert torch.equal(h0[f"xzt_{k}"], h1[f"xzt_{k}"])
+    moved = [
+        not torch.equal(r0.history[-1][f"xzt_{k}"], r1.history[-1][f"xzt_{k}"])
+        for k in ("poker", "tool")
+    ]
+    assert any(moved)
+    for k in ("poker", "tool"):
+        assert torch.equal(r1.poses[k].xzt, r1.history[-1][f"xzt_{k}"])
+    # the hook with an explicit final flag, and batched vs per trial
+    cfg = ScopeConfig(refine=rc1, **SMALL)
+    xzt = {k: r0.poses[k].xzt for k in ("poker", "tool")}
+    lw = r0.poses["poker"].log_weights
+    x_no, _, _, res_no = refine_kept(events, xzt, r0.contacts, lw, cfg, final=False)
+    x_yes, _, lw_yes, res = refine_kept(events, xzt, r0.contacts, lw, cfg, final=True)
+    assert res_no.family_accepted is None and res.family_accepted is not None
+    assert not torch.equal(x_yes["tool"], x_no["tool"])
+    assert torch.allclose(lw_yes.exp().sum(-1), torch.ones(2, dtype=D))
+    means, log_vol, acc = family_means(events, x_no, r0.contacts, cfg, rc1)
+    for k in ("poker", "tool"):
+        assert bool((acc[k] >= 1).all())
+        for b in range(2):
+            one, _, _ = family_means(
+                events[b],
+                {o: v[b] for o, v in x_no.items()},
+                _belief_row(r0.contacts, b),
+                cfg,
+                rc1,
+            )
+            assert torch.allclose(one[k], means[k][b], rtol=0, atol=1e-10)
+
+
+def _belief_row(beliefs, b):
+    from scope_torch.cpf import ContactBelief
+
+    fields = ("indices", "points_obj", "points_ee", "points_world", "forces_contact")
+    fields += ("forces_ee", "forces_world", "costs", "log_weights")
+    return {k: ContactBelief(**{f: getattr(v, f)[b] for f in fields}) for k, v in beliefs.items()}
 
 
 def test_batched_refinement_equals_one_trial_at_a_time(events, base_result):
@@ -210,6 +309,7 @@ def test_eval_refine_and_format():
         assert math.isfinite(res[name]["e_agg"])
         assert set(res[name]) >= {"poker_trans_cm", "tool_rot_deg", "e_agg", "elapsed_s"}
     assert res["time_ratio"] > 0
+    assert res["refine_s_per_trial"] > 0
     assert len(res["refined"]["elapsed_all_s"]) == 2
     assert res["refined"]["elapsed_s"] == min(res["refined"]["elapsed_all_s"])
     assert res["refine_score_after"] <= res["refine_score_before"]
