@@ -524,7 +524,8 @@ def _markdown(
         "force-torque and joint-torque noise with the paper's calibration, and **true in-hand "
         "poses drawn uniformly in the prior box** (translation +-3 cm, +-1 cm for the poker, "
         "rotation +-45 deg), so every trial starts from a different truth, many of them near "
-        "the box edge. One contact also leaves the tool's pose **partly ambiguous** (poses that "
+        "the box edge (the paper's protocol, one fixed grasp at the box centre, has its own "
+        "section below). One contact also leaves the tool's pose **partly ambiguous** (poses that "
         "slide or turn the tool about the contact explain the same wrenches and keep the "
         "losses near zero), which shows up as the large tool-rotation spread below. The "
         "paper's rows are printed beside ours for orientation: they are not a target the "
@@ -706,33 +707,37 @@ def _markdown(
         L.append(_bench_md(bench, fig))
         L.append("")
         c = bench["config"]
-        n_calls = 2 * c["n_cs"] * c["n_os"]
         sc = bench.get("scaling") or {}
         so, sl = sc.get("n_opp"), sc.get("n_clp")
         txt = (
-            f"Reading the scaling: the CPFGrasp part is a fixed chain of {n_calls} small batched "
-            f"calls per trial (2 objects x N_cs x N_os, each over N_opp x N_clp = "
-            f"{c['n_opp'] * c['n_clp']} problems), so at the paper's sizes it is dominated by "
-            "per-call cost and grows much slower than linearly"
+            "Reading the scaling: per pose iteration, CPFGrasp scores every contact-region "
+            "sample of both objects once per pose hypothesis (a cost table: N_opp x (region "
+            "samples) QPs in one closed-form batch), then runs its N_cs filter steps for both "
+            "objects in lock-step on table look-ups, and re-solves the final particles' QPs "
+            f"exactly. Per trial that is {c['n_os']} table builds and "
+            f"{c['n_os'] * c['n_cs']} short steps of a few tensor ops each, so at the paper's "
+            "sizes its cost is mostly the per-op overhead of eager PyTorch and grows slower than "
+            "its arithmetic"
         )
         if so and sl:
             txt += (
                 f" (fitted exponents {so['exponent']['cpf_s']:.2f} in N_opp, "
-                f"{sl['exponent']['cpf_s']:.2f} in N_clp, against 1 for its arithmetic)"
+                f"{sl['exponent']['cpf_s']:.2f} in N_clp, against 1 for the table in N_opp "
+                "and for the steps in N_clp)"
             )
         txt += (
             ". The pair losses cost N_opp^2 x N_clp^2 (L_C, L_F: every particle of every pose "
-            "pair) plus N_opp^2 x poker points (L_P: the tool's SDF at every poker surface point"
-            " of every pair)"
+            "pair, one cdist) plus the penetration count, which looks up only the poker points "
+            "near the tool's bounding box"
         )
         if so and sl:
             up = sl.get("exponent_upper") or sl["exponent"]
             txt += (
-                f": in N_opp they follow the expected square (exponent "
-                f"{so['exponent']['pair_s']:.2f}){_takeover(so)}; in "
-                f"N_clp the L_P term, which does not depend on N_clp, hides the square at small "
-                f"N_clp (exponent {sl['exponent']['pair_s']:.2f} over the sweep, "
-                f"{up['pair_s']:.2f} over its upper half)"
+                f": in N_opp they approach the expected square (exponent "
+                f"{so['exponent']['pair_s']:.2f} over the sweep, "
+                f"{(so.get('exponent_upper') or so['exponent'])['pair_s']:.2f} over its upper "
+                f"half){_takeover(so)}; in N_clp exponent {sl['exponent']['pair_s']:.2f} over "
+                f"the sweep, {up['pair_s']:.2f} over its upper half"
             )
         txt += (
             ". On a shared 2-core machine, torch's 2-thread parallelism on these small tensors "
@@ -742,33 +747,14 @@ def _markdown(
         L.append("")
         if bench.get("speedup_batched") is not None:
             goal = 3000
-            best = bench.get("speedup_best", max(bench["speedup"], bench["speedup_batched"]))
-            if best >= goal:
-                L.append(f"Goal: speed-up >= {goal}x. Met ({best:.0f}x).")
-            else:
-                txt = (
-                    f"Goal: speed-up >= {goal}x. **Not met on this machine** (best {best:.0f}x). "
-                    f"What limits it: a single trial is a chain of {n_calls} small CPFGrasp calls "
-                    f"whose per-call cost ({1e3 * bench['nnls_call_s']['float64']:.2f} ms per "
-                    f"NNLS call of {bench['nnls_call_s']['problems']} problems, against "
-                    f"{1e6 / bench['nnls_per_s']['cone_nnls_from_frame']['float64']:.2f} us per "
-                    "problem in a large batch) adds up to most of the trial"
-                )
-                a, b = bench.get("scope_trial_parts_s"), bench.get("batched_parts_per_trial_s")
-                if a and b:
-                    txt += (
-                        f"; batching {bench['batched_trials']} trials cuts the CPFGrasp part "
-                        f"from {a['cpf_s']:.2f} to {b['cpf_s']:.2f} s per trial but the pair "
-                        f"losses go from {a['pair_s']:.2f} to {b['pair_s']:.2f} s per trial "
-                        "(memory traffic: the penetration term evaluates the tool's SDF at "
-                        "every poker surface point for every pair of every trial at once)"
-                    )
-                txt += (
-                    ". Both live in scope.py, cpf.py and nnls.py (other engineers' modules): "
-                    "fewer, larger CPFGrasp calls (both objects in one call), a leaner NNLS "
-                    "kernel at small batches, and chunked pair losses are the levers."
-                )
-                L.append(txt)
+            one = bench["speedup"]
+            best = bench.get("speedup_best", max(one, bench["speedup_batched"]))
+            verdict = "met" if best >= goal else "**not met**"
+            L.append(
+                f"Goal: speed-up >= {goal}x: {verdict} for batched trials ({best:.0f}x); one "
+                f"trial alone: {one:.0f}x ({bench['scope_trial_s']:.3f} s against "
+                f"{bench['reference_trial_s']:.0f} s)."
+            )
             L.append("")
     # GPU
     L.append("## GPU")
