@@ -320,6 +320,13 @@ def _tables_as(tab: dict[str, Any], dtype: torch.dtype, device: Any) -> tuple[to
     return tab["by_dtype"][key]
 
 
+def _rows(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``table[idx]`` for a table ``(R, ...)`` and any index shape, by ``index_select``: about
+    2x faster than advanced indexing for the filter loop's rows of 3 or 12 (measured; for a
+    1-D table plain indexing is faster)."""
+    return table.index_select(0, idx.reshape(-1)).reshape(*idx.shape, *table.shape[1:])
+
+
 class _MultiSnapper:
     """Several objects' :class:`SurfaceSnapper` tables side by side, so that one lookup snaps
     the particles of every object (each to its own object's samples) in the same few ops.
@@ -384,8 +391,8 @@ class _MultiSnapper:
         # (reductions over a trailing dimension of size 3 are slow in eager torch on the CPU;
         # the dot products go through matmul instead: measured ~8x faster at this size)
         flat = (u.to(strides.dtype) @ strides + cstart).long()[..., 0]
-        cand = knn[cell_nearest[flat]]  # (..., n_obj, N, k) global
-        d = (pts[cand] - x[..., None, :]).square() @ ones3
+        cand = _rows(knn, cell_nearest[flat])  # (..., n_obj, N, k) global
+        d = (_rows(pts, cand) - x[..., None, :]).square() @ ones3
         return torch.gather(cand, -1, d.argmin(-1, keepdim=True))[..., 0]
 
 
@@ -712,11 +719,12 @@ class CPFGrasp:
             logit_table = c.spread * table / c.qp_scale  # the same formula as below
         offsets = (2.0 * motion - 1.0) * c.step_size
         k_pos = torch.arange(c.n_particles, dtype=dtype, device=device)
+        positions = (res_u[..., None] + k_pos) / c.n_particles  # systematic resampling
         log_w = torch.zeros(shape, dtype=dtype, device=device)
 
         def fit(idx: torch.Tensor):
-            R_c = R_eo @ frames[idx]
-            r_e = (R_eo @ pts[idx][..., None])[..., 0] + p_eo
+            R_c = R_eo @ _rows(frames, idx)
+            r_e = (R_eo @ _rows(pts, idx)[..., None])[..., 0] + p_eo
             alpha, f_c, cost = grasp_wrench_fit(R_c, r_e, w_p, weight_p, edges)
             return R_c, r_e, f_c, cost
 
@@ -727,11 +735,11 @@ class CPFGrasp:
             if step > 0:
                 cdf = log_w.exp().cumsum(-1)
                 cdf = cdf / cdf[..., -1:]
-                pos = (res_u[step][..., None] + k_pos) / c.n_particles
+                pos = positions[step]
                 pick = torch.searchsorted(cdf, pos, right=True).clamp_(max=c.n_particles - 1)
                 idx = torch.gather(idx, -1, pick)
             if c.step_size > 0:
-                idx = snapper.snap(pts[idx] + offsets[step])
+                idx = snapper.snap(_rows(pts, idx) + offsets[step])
             last = step == c.n_steps - 1
             if table is not None and use_table and not last:
                 logit = torch.gather(logit_table, -1, idx.reshape(flat)).reshape(shape)
