@@ -276,3 +276,19 @@ def test_multi_snapper_equals_each_objects_snapper(hex_key):
 def test_bad_evaluate_mode():
     with pytest.raises(ValueError, match="evaluate"):
         CPFConfig(evaluate="fast")
+
+
+def test_run_many_bad_input(hex_key):
+    m, _, _ = make_measurement(hex_key, 300)
+    cpf = CPFGrasp(CPFConfig(n_particles=8, n_steps=2))
+    assert cpf.run_many([]) == []
+    with pytest.raises(ValueError, match="one obj, T_ee_obj and draws entry"):
+        cpf.run_many([m, m], T_ee_obj=[None])
+    with pytest.raises(TypeError, match="ArmMeasurement"):
+        cpf.run_many([m, "wrench"])
+    # different hypothesis batches are filtered one after the other (same results as run)
+    T = _hypotheses(3)
+    a, b = cpf.run_many([m, m], T_ee_obj=[T, T[:2]], generator=torch.Generator().manual_seed(1))
+    g = torch.Generator().manual_seed(1)
+    a1, b1 = cpf.run(m, T_ee_obj=T, generator=g), cpf.run(m, T_ee_obj=T[:2], generator=g)
+    assert torch.equal(a.indices, a1.indices) and torch.equal(b.indices, b1.indices)
