@@ -39,7 +39,7 @@ def grasp_valid(
     """
     c = finger_centres(width, T_ee_obj.dtype, T_ee_obj.device)  # (w..., 2, 3)
     c_obj = geo.transform_points(geo.invert(T_ee_obj), c)
-    d, _ = obj.sdf(c_obj)
+    d, _ = obj.sdf(c_obj, compute_grad=False)
     return (d.abs() <= tol).all(-1)
 
 
