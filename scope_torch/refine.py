@@ -84,8 +84,9 @@ class RefineConfig:
     """Switch and parameters of the gradient refinement (``ScopeConfig(refine=RefineConfig())``).
 
     The defaults (every iteration, 3 Adam steps of 0.6 on all kept pairs, all four terms, CPF
-    weight 0.2, reweighting 5, a 64-pose family mean in the last iteration) are the best of a
-    small sweep on simulated trials (seeds 100-103); the paper's-losses-only variant is
+    weight 0.2, reweighting 5, a 128-pose family mean on box chords in the last iteration) are
+    the best of a small sweep on simulated trials (seeds 100-103); the paper's-losses-only
+    variant is
     ``RefineConfig(terms=("penetration", "contact", "force"))``.
 
     Attributes:
@@ -122,6 +123,12 @@ class RefineConfig:
         family_mass: multiply the pair weights by their families' sampled volume.
         family_seed: seed of the scrambled Sobol points of the family (the family uses no
             random numbers of SCOPE's generator).
+        family_chord: draw each turn's slides on the chord of the prior box along the turned
+            tangent (weighted by the chord's length, so the family stays uniform) instead of
+            on ``[-diag, diag]``, where most slides leave the box.
+        family_cone: draw the turns only where the parent's contact normal stays in the
+            friction cone (a closed-form interval; off by default: it cuts family members
+            whose contact normal differs from the parent's, and measured worse).
     """
 
     steps: int = 3
@@ -140,11 +147,13 @@ class RefineConfig:
     objects: tuple[str, ...] = OBJECTS
     penetration_points: int | None = 256
     reweight: float = 5.0
-    family_samples: int = 64
+    family_samples: int = 128
     family_tol: float = 0.001
     family_pen_tol: float = 0.001
     family_mass: bool = True
     family_seed: int = 0
+    family_cone: bool = False
+    family_chord: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0:
@@ -551,6 +560,42 @@ def _rot2(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return torch.stack((c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]), -1)
 
 
+def _cone_interval(
+    T0: torch.Tensor, g: torch.Tensor, f_e: torch.Tensor, mu: float, A: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(lo, hi) (*B, K)``: the turns ``alpha`` in ``[-A, A]`` about E's y axis that keep the
+    parent's outward normal (object-frame gradient ``g`` at the contact, pose ``T0``) within the
+    friction cone of ``-f_e``: ``-(R_y(alpha) n) . f / |f| >= cos(atan mu)``, i.e.
+    ``rho cos(alpha - beta) >= kappa``. Where that interval misses ``[-A, A]``: ``[-A, A]``."""
+    n = (T0[..., :3, :3] @ g[..., None])[..., 0]
+    n = n / n.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    f = f_e / f_e.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    # R_y(alpha) n . f = cos(alpha) (n_x f_x + n_z f_z) + sin(alpha) (n_z f_x - n_x f_z) + n_y f_y
+    a = -(n[..., 0] * f[..., 0] + n[..., 2] * f[..., 2])
+    b = -(n[..., 2] * f[..., 0] - n[..., 0] * f[..., 2])
+    kappa = math.cos(math.atan(mu)) + n[..., 1] * f[..., 1]
+    rho = torch.sqrt(a.square() + b.square()).clamp(min=1e-12)
+    beta = torch.atan2(b, a)
+    w = torch.acos((kappa / rho).clamp(-1.0, 1.0))
+    lo = torch.maximum(beta - w, -A)
+    hi = torch.minimum(beta + w, A)
+    bad = (hi <= lo) | (kappa > rho)
+    return torch.where(bad, -A, lo), torch.where(bad, A, hi)
+
+
+def _box_chord(
+    pivot: torch.Tensor, tang: torch.Tensor, half: torch.Tensor, cap: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(lo, hi) (...)``: the slides ``s`` in ``[-cap, cap]`` with ``pivot + s tang (..., 2)``
+    inside the box ``|x| <= half[0], |z| <= half[1]`` (an empty chord gives ``lo == hi``)."""
+    tj = torch.where(tang.abs() < 1e-12, torch.full_like(tang, 1e-12), tang)
+    e1 = (-half - pivot) / tj
+    e2 = (half - pivot) / tj
+    lo = torch.minimum(e1, e2).amax(-1).clamp(min=-cap)
+    hi = torch.maximum(e1, e2).amin(-1).clamp(max=cap)
+    return lo, torch.maximum(hi, lo)
+
+
 def _family_samples(
     event: Any,
     k: str,
@@ -568,12 +613,16 @@ def _family_samples(
 
     Candidates: the parent ``u0 (*B, K, 3)`` turned by ``alpha`` about the contact (the in-plane
     axis through it) and slid by ``s`` along the turned surface tangent, ``(alpha, s)`` from the
-    unit square ``q (M, 2)`` scaled to ranges that contain every such pose of the box (a turn by
-    more than twice the cone's half-angle breaks the cone; the box bounds turn and slide); then
-    ``newton`` steps along the in-plane normal put the surface back onto the contact point.
-    Returns ``(u (*B, K, 1 + M, 3), ok (*B, K, 1 + M), T_ee_obj (..., 4, 4), log_range (*B, K))``
-    with the parent first (always accepted) and ``log_range`` the log area of the sampled
-    ``(alpha, s)`` rectangle.
+    unit square ``q (M, >= 2)``: ``alpha`` uniform on a range that contains every such turn of
+    the box (a turn by more than twice the cone's half-angle breaks the cone; with
+    ``rc.family_cone`` only the turns keeping the parent's normal in the cone,
+    :func:`_cone_interval`), ``s`` uniform on that turn's chord of the box
+    (:func:`_box_chord`, with ``rc.family_chord``; else ``[-diag, diag]``); then two Newton steps
+    along the in-plane normal put the surface back onto the contact point.
+    Returns ``(u (*B, K, 1 + M, 3), ok (*B, K, 1 + M), T_ee_obj (..., 4, 4), log_range (*B, K),
+    chord (*B, K, 1 + M))`` with the parent first (always accepted), ``log_range`` the log
+    length of the ``alpha`` range and ``chord`` each candidate's slide range (its importance
+    weight: ``mean(ok * chord) * exp(log_range)`` estimates the family's area in ``(alpha, s)``).
     """
     m = getattr(event, k)
     nb = len(event.batch_shape)
@@ -594,17 +643,25 @@ def _family_samples(
     p = c_e[..., None, :][..., [0, 2]]  # (*B, K, 1, 2)
     lever = (u0[..., None, :2] - p).norm(dim=-1).clamp(min=1e-9)  # (*B, K, 1)
     a_max = min(2 * float(half[2]), 2 * math.atan(sc.mu))
-    A = (diag / lever).clamp(max=a_max)
+    A = (diag / lever).clamp(max=a_max)[..., 0]  # (*B, K)
+    a_lo, a_hi = -A, A
+    if rc.family_cone:  # the turns that keep the parent's normal in the cone: an interval
+        a_lo, a_hi = _cone_interval(T0, g, f_e, sc.mu, A)
     q = q.to(u0)
-    alpha = (2 * q[:, 0] - 1) * A  # (*B, K, M)
-    slide = (2 * q[:, 1] - 1) * diag
-    t = (
-        p
-        + _rot2(alpha, u0[..., None, :2] - p)
-        + slide[..., None] * _rot2(alpha, tangent[..., None, :])
-    )
-    u = torch.cat((t, (u0[..., None, 2] + alpha)[..., None]), -1)
-    u = torch.cat((u0[..., None, :], u), -2)  # (*B, K, 1 + M, 3)
+    alpha = a_lo[..., None] + q[:, 0] * (a_hi - a_lo)[..., None]  # (*B, K, M)
+    alpha = torch.cat((torch.zeros_like(alpha[..., :1]), alpha), -1)  # the parent first
+    pivot = p + _rot2(alpha, u0[..., None, :2] - p)  # (*B, K, 1 + M, 2)
+    tang = _rot2(alpha, tangent[..., None, :])
+    if rc.family_chord:  # slides that keep the translation in the box: a chord per turn
+        s_lo, s_hi = _box_chord(pivot, tang, half[:2], diag)
+    else:
+        s_lo, s_hi = torch.full_like(alpha, -diag), torch.full_like(alpha, diag)
+    chord = s_hi - s_lo
+    slide = s_lo + torch.cat((torch.zeros_like(q[:1, 1]), q[:, 1])) * chord
+    slide[..., 0] = 0.0
+    t = pivot + slide[..., None] * tang
+    u = torch.cat((t, (u0[..., None, 2] + alpha)[..., None]), -1)  # (*B, K, 1 + M, 3)
+    u[..., 0, :] = u0
     ce = c_e[..., None, None, :]  # (*B, K, 1, 1, 3)
     for it in range(3):
         T = geo.se2_to_matrix(u) @ nom
@@ -628,8 +685,8 @@ def _family_samples(
         cp = torch.as_tensor(obj.contact_points).to(u)
         near = (co[..., None, :] - cp).norm(dim=-1).amin(-1)
         ok = ok & (near < 2 * rc.family_tol)
-    log_range = (2 * A[..., 0]).log() + (2 * diag).log()
-    return u, ok, T, log_range
+    log_range = (a_hi - a_lo).clamp(min=1e-12).log()
+    return u, ok, T, log_range, chord
 
 
 def _deepest(
@@ -707,11 +764,14 @@ def family_means(
     q = eng.draw(rc.family_samples, dtype=torch.float64).to(ref)
     samples, oks, Ts = {}, {}, {}
     log_vol = torch.zeros_like(ref[..., 0])
+    wts = {}
     for k in OBJECTS:
         b = beliefs[k]
         c_w = b.mean_point().to(ref)
         f_w = (b.weights[..., None] * b.forces_world).sum(-2).to(ref)
-        samples[k], oks[k], Ts[k], lr = _family_samples(event, k, xzt[k], c_w, f_w, sc, rc, q)
+        samples[k], oks[k], Ts[k], lr, wts[k] = _family_samples(
+            event, k, xzt[k], c_w, f_w, sc, rc, q
+        )
         log_vol = log_vol + lr
     # overlap with the other object of the pair, at its own (parent) pose
     T_we = {k: _batch_view(getattr(event, k).T_world_ee.to(ref), nb, 1) for k in OBJECTS}
@@ -728,10 +788,11 @@ def family_means(
         oks[k][..., 0] = True
     means, accepted = {}, {}
     for k in OBJECTS:
-        w = oks[k].to(ref)
-        accepted[k] = w.sum(-1)
+        accepted[k] = oks[k].to(ref).sum(-1)
+        # importance weights: a slide drawn on a chord of length L has density 1 / L
+        w = oks[k].to(ref) * wts[k].clamp(min=1e-9)
         means[k] = se2_weighted_mean(samples[k], w)
-        log_vol = log_vol + (accepted[k] / w.shape[-1]).log()
+        log_vol = log_vol + (w.sum(-1) / w.shape[-1]).log()
     return means, log_vol, accepted
 
 

@@ -11,6 +11,8 @@ from scope_torch import sim
 from scope_torch.refine import (
     PairContacts,
     RefineConfig,
+    _box_chord,
+    _cone_interval,
     _deepest,
     _family_samples,
     eval_refine,
@@ -203,9 +205,9 @@ def test_family_samples_touch_the_contact(events, base_result):
         c_w = b.mean_point()
         f_w = (b.weights[..., None] * b.forces_world).sum(-2)
         u0 = res.poses[k].xzt
-        u, ok, T, log_range = _family_samples(events, k, u0, c_w, f_w, cfg, rc, q)
+        u, ok, T, log_range, chord = _family_samples(events, k, u0, c_w, f_w, cfg, rc, q)
         assert u.shape == (2, cfg.n_opp, 33, 3) and ok.shape == (2, cfg.n_opp, 33)
-        assert torch.isfinite(log_range).all()
+        assert torch.isfinite(log_range).all() and bool((chord >= 0).all())
         assert bool(ok.any())
         m = getattr(events, k)
         c_e = geo.transform_points(geo.invert(m.T_world_ee)[:, None], c_w[..., None, :])
@@ -218,6 +220,54 @@ def test_family_samples_touch_the_contact(events, base_result):
         assert torch.allclose(T_chk, T)
         # the parent moved at most the Newton correction of its own contact point
         assert float((u[..., 0, :2] - u0[..., :2]).abs().max()) < 0.01
+
+
+def test_box_chord_matches_brute_force():
+    """The slide interval keeping ``pivot + s tang`` in the box equals a dense scan of s."""
+    gen = torch.Generator().manual_seed(1)
+    half = torch.tensor([0.03, 0.02], dtype=D)
+    pivot = (2 * torch.rand(50, 2, dtype=D, generator=gen) - 1) * 0.05
+    ang = torch.rand(50, dtype=D, generator=gen) * 2 * math.pi
+    tang = torch.stack((ang.cos(), ang.sin()), -1)
+    tang[0] = torch.tensor([1.0, 0.0], dtype=D)  # axis-aligned directions
+    cap = torch.tensor(0.04, dtype=D)
+    lo, hi = _box_chord(pivot, tang, half, cap)
+    s = torch.linspace(-0.04, 0.04, 80001, dtype=D)
+    inside = ((pivot[:, None] + s[:, None] * tang[:, None]).abs() <= half).all(-1)  # (50, S)
+    step = float(s[1] - s[0])
+    for i in range(50):
+        if not bool(inside[i].any()):
+            assert float(hi[i] - lo[i]) < 2 * step
+            continue
+        si = s[inside[i]]
+        assert abs(float(si.min() - lo[i])) < 2 * step and abs(float(si.max() - hi[i])) < 2 * step
+
+
+def test_cone_interval_matches_brute_force():
+    """The closed-form turn interval equals a scan of the cone condition over alpha."""
+    gen = torch.Generator().manual_seed(2)
+    mu, A = 0.4, torch.full((200,), 0.7, dtype=D)
+    g = torch.nn.functional.normalize(torch.randn(200, 3, dtype=D, generator=gen), dim=-1)
+    f = torch.nn.functional.normalize(torch.randn(200, 3, dtype=D, generator=gen), dim=-1)
+    f = torch.nn.functional.normalize(f - 2.5 * g, dim=-1)  # mostly against the normal
+    T0 = geo.se2_to_matrix((torch.rand(200, 3, dtype=D, generator=gen) - 0.5) * 2)
+    lo, hi = _cone_interval(T0, g, f, mu, A)
+    a = torch.linspace(-0.7, 0.7, 14001, dtype=D)
+    n = (T0[:, None, :3, :3] @ g[:, None, :, None])[..., 0]  # (200, 1, 3)
+    R = geo.se2_to_matrix(torch.stack((0 * a, 0 * a, a), -1))[:, :3, :3]  # (S, 3, 3)
+    nr = (R @ n[..., None])[..., 0]  # (200, S, 3)
+    ok = -(nr * f[:, None]).sum(-1) >= math.cos(math.atan(mu))
+    step = float(a[1] - a[0])
+    checked = 0
+    for i in range(200):
+        if bool(ok[i].any()) and not bool(ok[i].all()):
+            ai = a[ok[i]]
+            assert abs(float(ai.min() - lo[i])) < 2 * step
+            assert abs(float(ai.max() - hi[i])) < 2 * step
+            checked += 1
+        elif not bool(ok[i].any()):  # nothing keeps the cone: the whole range
+            assert float(lo[i]) == -0.7 and float(hi[i]) == 0.7
+    assert checked > 20
 
 
 def test_deepest_point_matches_brute_force(events):
