@@ -39,7 +39,8 @@ uniform in the box, the posterior given the contact is uniform on that family (c
 grasp validity, the friction cone and no overlap), and its mean has a smaller expected error
 than any one point of it. :func:`family_means` replaces each kept pair by the mean of
 ``family_samples`` poses of its contact family per object (turned about and slid along the
-pair's own contact point, quasi-random, checked) and, with ``family_mass``, multiplies the
+pair's contact point, quasi-random, checked; the tool's contact point is moved halfway to the
+poker's, ``family_anchor``) and, with ``family_mass``, multiplies the
 pair weights by the family's sampled volume (the pair's marginal likelihood). The kept pairs
 of the last iteration are then these means, not points of the family; their contact beliefs
 stay those of the refined pairs.
@@ -84,7 +85,8 @@ class RefineConfig:
     """Switch and parameters of the gradient refinement (``ScopeConfig(refine=RefineConfig())``).
 
     The defaults (every iteration, 3 Adam steps of 0.6 on all kept pairs, all four terms, CPF
-    weight 0.2, reweighting 5, a 128-pose family mean on box chords in the last iteration) are
+    weight 0.2, reweighting 5, a 128-pose family mean on box chords in the last iteration, the
+    tool's family about the midpoint of the pair's two contact points) are
     the best of a small sweep on simulated trials (seeds 100-103); the paper's-losses-only
     variant is
     ``RefineConfig(terms=("penetration", "contact", "force"))``.
@@ -129,6 +131,11 @@ class RefineConfig:
         family_cone: draw the turns only where the parent's contact normal stays in the
             friction cone (a closed-form interval; off by default: it cuts family members
             whose contact normal differs from the parent's, and measured worse).
+        family_anchor: where the tool's family touches: ``(1 - a)`` x the tool's own weighted
+            contact point plus ``a`` x the poker's (0: its own; the poker's family always
+            touches at the poker's own point). The two contact means of a pair lie several
+            mm apart (the tool's particles spread over its surface, the poker's sit on its
+            small tip); the midpoint measured best.
     """
 
     steps: int = 3
@@ -154,6 +161,7 @@ class RefineConfig:
     family_seed: int = 0
     family_cone: bool = False
     family_chord: bool = True
+    family_anchor: float = 0.5
 
     def __post_init__(self) -> None:
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0:
@@ -205,6 +213,9 @@ class RefineConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name} must be a finite number > 0, got {v!r}")
+        a = self.family_anchor
+        if isinstance(a, bool) or not (isinstance(a, (int, float)) and 0 <= a <= 1):
+            raise ValueError(f"RefineConfig.family_anchor must be in [0, 1], got {a!r}")
 
 
 @dataclass
@@ -743,7 +754,8 @@ def family_means(
     the friction cone and no overlap with the pair's other object), so its mean, not the point
     where the filter stopped, is the estimate with the least expected error. Per pair and
     object, ``rc.family_samples`` poses of that family (see :func:`_family_samples`) around the
-    pair's own weighted contact point and force (its beliefs), checked for overlap with the
+    pair's weighted contact point (its beliefs; the tool's moved ``rc.family_anchor`` of the way
+    to the poker's) and force, checked for overlap with the
     other object of the pair (deepest poker point inside the tool > ``family_pen_tol``), are
     averaged (SE(2) mean; the parent is always one of them).
 
@@ -765,12 +777,14 @@ def family_means(
     samples, oks, Ts = {}, {}, {}
     log_vol = torch.zeros_like(ref[..., 0])
     wts = {}
+    c_w = {k: beliefs[k].mean_point().to(ref) for k in OBJECTS}
+    a = float(rc.family_anchor)
+    c_w["tool"] = (1 - a) * c_w["tool"] + a * c_w["poker"]  # the tool touches nearer the poker
     for k in OBJECTS:
         b = beliefs[k]
-        c_w = b.mean_point().to(ref)
         f_w = (b.weights[..., None] * b.forces_world).sum(-2).to(ref)
         samples[k], oks[k], Ts[k], lr, wts[k] = _family_samples(
-            event, k, xzt[k], c_w, f_w, sc, rc, q
+            event, k, xzt[k], c_w[k], f_w, sc, rc, q
         )
         log_vol = log_vol + lr
     # overlap with the other object of the pair, at its own (parent) pose

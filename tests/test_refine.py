@@ -326,6 +326,31 @@ def test_family_mean_only_at_the_last_iteration(events):
             assert torch.allclose(one[k], means[k][b], rtol=0, atol=1e-10)
 
 
+def test_family_anchor_moves_only_the_tools_contact(events, base_result):
+    """``family_anchor = a`` is the plain family (``a = 0``) of a tool whose contact particles
+    all sit ``a`` of the way to the poker's weighted contact point (both objects' means and the
+    family volumes)."""
+    import dataclasses
+
+    res = base_result
+    cfg = res.config
+    xzt = {k: res.poses[k].xzt for k in ("poker", "tool")}
+    rc0 = RefineConfig(family_samples=16, family_anchor=0.0)
+    base, _, _ = family_means(events, xzt, res.contacts, cfg, rc0)
+    tb = res.contacts["tool"]
+    for a in (0.5, 1.0):
+        got, lv, _ = family_means(
+            events, xzt, res.contacts, cfg, dataclasses.replace(rc0, family_anchor=a)
+        )
+        off = a * (res.contacts["poker"].mean_point() - tb.mean_point())
+        moved = dataclasses.replace(tb, points_world=tb.points_world + off[..., None, :])
+        want, lv0, _ = family_means(events, xzt, {**res.contacts, "tool": moved}, cfg, rc0)
+        for k in ("poker", "tool"):  # the poker's members are checked against the tool parent
+            assert torch.allclose(got[k], want[k], rtol=0, atol=1e-12)
+        assert torch.allclose(lv, lv0, rtol=0, atol=1e-12)
+    assert not torch.equal(got["tool"], base["tool"])
+
+
 def _belief_row(beliefs, b):
     from scope_torch.cpf import ContactBelief
 
@@ -380,6 +405,8 @@ def test_bad_inputs(events, base_result):
         RefineConfig(top_k=0)
     with pytest.raises(ValueError, match="optimizer"):
         RefineConfig(optimizer="lbfgs")
+    with pytest.raises(ValueError, match="family_anchor"):
+        RefineConfig(family_anchor=1.5)
     with pytest.raises(TypeError, match="RefineConfig"):
         ScopeConfig(refine=True)
     with pytest.raises(TypeError, match="RefineConfig"):
