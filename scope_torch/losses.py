@@ -27,8 +27,12 @@ LOSS_NAMES = ("penetration", "contact", "force")
 
 
 def _safe_norm(x: torch.Tensor, eps: float = 1e-18) -> torch.Tensor:
-    """Euclidean norm along the last axis with a finite gradient at zero."""
-    return (x.square().sum(-1) + eps).sqrt()
+    """Euclidean norm along the last axis with a finite gradient at zero.
+
+    The sum of squares goes through a matrix product with ones: eager torch's reduction over a
+    trailing axis of size 3 is several times slower on the CPU (measured)."""
+    ones = torch.ones(x.shape[-1], 1, dtype=x.dtype, device=x.device)
+    return ((x.square() @ ones)[..., 0] + eps).sqrt()
 
 
 def _pairwise_weighted_norm(

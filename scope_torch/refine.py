@@ -289,6 +289,18 @@ def _batch_view(t: torch.Tensor, nb: int, extra: int) -> torch.Tensor:
     return t.reshape(*t.shape[:nb], *([1] * extra), *t.shape[nb:])
 
 
+_EDGES: dict[tuple, torch.Tensor] = {}
+
+
+def _edges(mu: float, n_f: int, dtype: torch.dtype, device: Any) -> torch.Tensor:
+    """The cone's edges, one tensor per (mu, N_f, dtype, device), so that the NNLS's cached
+    cone constants are reused across the refinement's many calls."""
+    key = (float(mu), int(n_f), dtype, str(device))
+    if key not in _EDGES:
+        _EDGES[key] = friction_cone_edges(mu, n_f, dtype=dtype, device=device)
+    return _EDGES[key]
+
+
 def _refit(
     m: Any,
     T_eo: torch.Tensor,
@@ -306,8 +318,8 @@ def _refit(
     w = _batch_view(m.wrench, nb, 2)
     weight = measurement_weight(m.wrench_cov)
     weight = _batch_view(weight, nb, 2)
-    edges = friction_cone_edges(scfg.mu, scfg.n_f, dtype=r_e.dtype, device=r_e.device)
-    res = cone_nnls_from_frame(R_c, r_e, edges, w, weight, check=False)
+    edges = _edges(scfg.mu, scfg.n_f, r_e.dtype, r_e.device)
+    res = cone_nnls_from_frame(R_c, r_e, edges, w, weight, check=False, certify=False)
     log_w = normalize_log_weights(scfg.spread * res.cost / scfg.qp_scale)
     f_e = (R_c @ res.force[..., None])[..., 0]
     T_we = _batch_view(m.T_world_ee, nb, 2)
