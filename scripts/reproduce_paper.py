@@ -501,8 +501,9 @@ def _markdown(
         L.append("")
         L.append(
             f"The speed section below comes from a re-run of the benchmark alone on "
-            f"{meta['bench_rerun']} (same settings, 1 thread), after per-part timings of the "
-            "batched runs were added to it."
+            f"{meta['bench_rerun']} (1 thread"
+            + (f"; {meta['bench_rerun_note']}" if meta.get("bench_rerun_note") else "")
+            + ")."
         )
     if ov:
         L.append("")
@@ -749,11 +750,16 @@ def _markdown(
             goal = 3000
             one = bench["speedup"]
             best = bench.get("speedup_best", max(one, bench["speedup_batched"]))
-            verdict = "met" if best >= goal else "**not met**"
+            what = (
+                "met, for one trial and for batched trials"
+                if one >= goal
+                else ("met for batched trials" if best >= goal else "**not met**")
+            )
             L.append(
-                f"Goal: speed-up >= {goal}x: {verdict} for batched trials ({best:.0f}x); one "
-                f"trial alone: {one:.0f}x ({bench['scope_trial_s']:.3f} s against "
-                f"{bench['reference_trial_s']:.0f} s)."
+                f"Goal: speed-up >= {goal}x: {what} in this run (one trial {one:.0f}x, "
+                f"{bench['scope_trial_s']:.3f} s against {bench['reference_trial_s']:.0f} s; "
+                f"batched up to {best:.0f}x). Both sides of the ratio vary on this shared "
+                "machine (see the note at the top of this page)."
             )
             L.append("")
     # GPU
