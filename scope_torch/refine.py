@@ -84,10 +84,12 @@ REFINE_TERMS = ("penetration", "contact", "force", "cpf")
 class RefineConfig:
     """Switch and parameters of the gradient refinement (``ScopeConfig(refine=RefineConfig())``).
 
-    The defaults (every iteration, 3 Adam steps of 0.6 on all kept pairs, all four terms, CPF
+    The defaults (every iteration, 2 Adam steps of 0.9 on all kept pairs, all four terms, CPF
     weight 0.2, reweighting 5, a 128-pose family mean on box chords in the last iteration, the
     tool's family about the midpoint of the pair's two contact points) are
-    the best of a small sweep on simulated trials (seeds 100-103); the paper's-losses-only
+    the best of a small sweep on simulated trials (seeds 100-103) that stays within twice the
+    base estimator's time (3 steps of 0.6 are a little more accurate and ~2.2x); the
+    paper's-losses-only
     variant is
     ``RefineConfig(terms=("penetration", "contact", "force"))``.
 
@@ -138,8 +140,8 @@ class RefineConfig:
             small tip); the midpoint measured best.
     """
 
-    steps: int = 3
-    lr: float = 0.6
+    steps: int = 2
+    lr: float = 0.9
     top_k: int | None = None
     when: str = "every"
     terms: tuple[str, ...] = REFINE_TERMS
