@@ -508,8 +508,10 @@ class CPFGrasp:
     "table" (or "auto" for regions of at most ``TABLE_RATIO * n_particles * n_steps``
     samples) the QP is solved once for every sample of the region under every hypothesis, and
     the filter steps look costs up instead of solving: the same filter, far fewer (and larger)
-    NNLS calls. The final particles' QPs are solved again, so the belief's costs, forces and
-    weights are exactly those of per-particle evaluation.
+    NNLS calls. The table's costs agree with per-particle QPs to ~1e-10 relative (float32
+    candidate selection, float64 cost), so the filter takes the same path (tested on SCOPE and
+    CPFGrasp runs); the final particles' QPs are solved again exactly, so the belief's costs,
+    forces and weights are the per-particle solutions at those particles.
     """
 
     def __init__(self, config: CPFConfig | None = None) -> None:
