@@ -244,6 +244,19 @@ class SurfaceSnapper:
         return torch.gather(cand, -1, d.argmin(-1, keepdim=True))[..., 0]
 
 
+_EDGES: dict[tuple, torch.Tensor] = {}
+
+
+def shared_cone_edges(mu: float, n_f: int, dtype: torch.dtype, device: Any) -> torch.Tensor:
+    """:func:`~scope_torch.nnls.friction_cone_edges`, one tensor per (mu, N_f, dtype, device),
+    so that the NNLS's cone constants (cached per edge tensor) are built once, not per call.
+    Internal: the tensor is shared, do not modify it."""
+    key = (float(mu), int(n_f), dtype, str(device))
+    if key not in _EDGES:
+        _EDGES[key] = friction_cone_edges(mu, n_f, dtype=dtype, device=device)
+    return _EDGES[key]
+
+
 def measurement_weight(wrench_cov: torch.Tensor) -> torch.Tensor:
     """``Sigma_m^-1``: its diagonal ``(..., 6)`` if Sigma_m is diagonal, else ``(..., 6, 6)``."""
     off = wrench_cov - torch.diag_embed(torch.diagonal(wrench_cov, dim1=-2, dim2=-1))
@@ -631,14 +644,7 @@ class CPFGrasp:
         return self._filter(parts, draws)
 
     def _edges(self, dtype: torch.dtype, device: Any) -> torch.Tensor:
-        """The cone's edges, one tensor per dtype/device and config (so that the NNLS's cached
-        cone constants are reused across runs)."""
-        c = self.config
-        key = (c.mu, c.n_edges, dtype, str(device))
-        cache = self.__dict__.setdefault("_edge_cache", {})
-        if key not in cache:
-            cache[key] = friction_cone_edges(c.mu, c.n_edges, dtype=dtype, device=device)
-        return cache[key]
+        return shared_cone_edges(self.config.mu, self.config.n_edges, dtype, device)
 
     def _use_table(self, sizes: list[int]) -> bool:
         c = self.config

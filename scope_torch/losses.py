@@ -8,11 +8,16 @@ function returns one value per pair ``(...)``; the caller arranges ``...`` (SCOP
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
 
+from . import geometry as geo
+
 __all__ = [
+    "PointClusters",
+    "point_clusters",
     "all_pairs",
     "contact_consistency",
     "force_alignment",
@@ -120,3 +125,109 @@ def scope_score(
     for t in terms[1:]:
         out = out + t
     return out
+
+
+class PointClusters:
+    """A point set (the poker's surface samples) in small clusters with bounding spheres, to
+    evaluate an object's SDF at many rigid placements of it without querying the points that
+    cannot be inside.
+
+    For placements ``T_rel (..., 4, 4)`` (points into the object's frame) a cluster is placed
+    only if its sphere comes within one SDF grid cell of the object mesh's bounding box, and only
+    its points within that padded box are looked up. A point farther than one grid cell outside
+    the box sits in a cell whose eight nodes are all outside the mesh, where the trilinear SDF is
+    positive: counts of negative values and penetration depths are exactly those of a query of
+    every point (tested). Objects without ``bounds`` and ``resolution`` get every point queried.
+    """
+
+    def __init__(self, pts: torch.Tensor, cell: float = 0.01) -> None:
+        pts = pts.detach()
+        self.points = pts
+        key = torch.floor((pts - pts.amin(0)) / cell).long()
+        _, cid = torch.unique(key, dim=0, return_inverse=True)
+        n_c = int(cid.max()) + 1
+        order = torch.argsort(cid, stable=True)
+        counts = torch.bincount(cid, minlength=n_c)
+        slot = torch.arange(pts.shape[0]) - torch.repeat_interleave(
+            torch.cumsum(counts, 0) - counts, counts
+        )
+        p_max = int(counts.max())
+        self.members = torch.zeros(n_c, p_max, dtype=torch.long)
+        self.mask = torch.zeros(n_c, p_max, dtype=torch.bool)
+        self.members[cid[order], slot] = order
+        self.mask[cid[order], slot] = True
+        self.centres = torch.zeros(n_c, 3, dtype=pts.dtype).index_add_(0, cid, pts) / counts[
+            :, None
+        ].to(pts.dtype)
+        self.radii = torch.zeros(n_c, dtype=pts.dtype).scatter_reduce_(
+            0, cid, (pts - self.centres[cid]).norm(dim=-1), reduce="amax"
+        )
+
+    def sdf_where_negative_possible(
+        self, T_rel: torch.Tensor, obj: Any, mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, tuple[int, ...]]:
+        """``(placement (n,), sdf (n,), batch)``: the SDF values of the placed points that can be
+        negative, with the flat index of their placement in ``batch`` (``T_rel``'s batch shape
+        broadcast with ``mask``'s); placements where ``mask`` is False are skipped."""
+        batch = tuple(T_rel.shape[:-2]) if mask is None else tuple(mask.shape)
+        T_flat = T_rel.expand(*batch, 4, 4).reshape(-1, 4, 4)
+        pts = self.points.to(T_rel)
+        bounds = getattr(obj, "bounds", None)
+        res = getattr(obj, "resolution", None)
+        if bounds is None or res is None:
+            d, _ = obj.sdf(geo.transform_points(T_flat, pts), compute_grad=False)
+            place = torch.arange(T_flat.shape[0], device=T_rel.device)[:, None].expand_as(d)
+            if mask is not None:
+                keep = mask.reshape(-1)
+                d, place = d[keep], place[keep]
+            return place.reshape(-1), d.reshape(-1), batch
+        b = torch.as_tensor(bounds).to(T_rel)
+        pad = 1.001 * float(res)
+        lo, hi = b[0] - pad, b[1] + pad
+        c = geo.transform_points(T_flat, self.centres.to(T_rel))  # (S, C, 3)
+        gap = (lo - c).clamp(min=0) + (c - hi).clamp(min=0)
+        near = gap.square().sum(-1) <= self.radii.to(T_rel).square()  # (S, C)
+        if mask is not None:
+            near = near & mask.reshape(-1, 1)
+        hit = near.nonzero()  # (K, 2): placement, cluster
+        empty = torch.zeros(0, dtype=T_rel.dtype, device=T_rel.device)
+        if hit.shape[0] == 0:
+            return hit[:, 0], empty, batch
+        members = self.members.to(T_rel.device)[hit[:, 1]]  # (K, P)
+        valid = self.mask.to(T_rel.device)[hit[:, 1]]
+        q = geo.transform_points(T_flat[hit[:, 0]], pts[members])  # (K, P, 3)
+        k_idx, p_idx = (valid & ((q >= lo) & (q <= hi)).all(-1)).nonzero(as_tuple=True)
+        if k_idx.numel() == 0:
+            return hit[:0, 0], empty, batch
+        d, _ = obj.sdf(q[k_idx, p_idx], compute_grad=False)
+        return hit[k_idx, 0], d, batch
+
+    def count_inside(self, T_rel: torch.Tensor, obj: Any) -> torch.Tensor:
+        """``(...)`` N_PP: how many points lie inside ``obj`` (SDF < 0) per placement."""
+        place, d, batch = self.sdf_where_negative_possible(T_rel, obj)
+        n = torch.zeros(math.prod(batch), dtype=T_rel.dtype, device=T_rel.device)
+        return n.index_add_(0, place, (d < 0).to(T_rel.dtype)).reshape(batch)
+
+    def deepest(
+        self, T_rel: torch.Tensor, obj: Any, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``(...)`` depth (m, >= 0) of the deepest point inside ``obj`` per placement (0 where
+        ``mask`` is False)."""
+        place, d, batch = self.sdf_where_negative_possible(T_rel, obj, mask)
+        depth = torch.zeros(math.prod(batch), dtype=T_rel.dtype, device=T_rel.device)
+        return depth.scatter_reduce(0, place, (-d).clamp(min=0), reduce="amax").reshape(batch)
+
+
+_CLUSTERS: dict[tuple, PointClusters] = {}
+
+
+def point_clusters(pts: torch.Tensor) -> PointClusters:
+    """A cached :class:`PointClusters` of ``pts (P, 3)`` (keyed by content, dtype and device)."""
+    p = pts.detach()
+    key = (tuple(p.shape), p.dtype, str(p.device), hash(p.cpu().numpy().tobytes()))
+    hit = _CLUSTERS.get(key)
+    if hit is None or not torch.equal(hit.points.to(p), p):
+        if len(_CLUSTERS) > 16:
+            _CLUSTERS.clear()
+        hit = _CLUSTERS[key] = PointClusters(p.cpu())
+    return hit

@@ -955,7 +955,6 @@ def cone_nnls_gram(
             and ``c = G^T W w`` (structure-of-arrays layout, as the kernel works).
         c0: ``(b,)`` ``w^T W w``.
         E: ``(3, N_f)`` a shared cone (as in :func:`cone_nnls`).
-
         select_dtype: run the candidate selection (the closed-form kernel) in this dtype,
             e.g. float32 for float64 problems (~1.6x faster), then evaluate the cost of the
             selected force in ``X``'s dtype. Rounding ``alpha`` keeps the force on its face, where
@@ -971,9 +970,16 @@ def cone_nnls_gram(
     sample; its final particles are re-solved by :func:`cone_nnls_from_frame`). No autograd
     guarantees beyond those of the selected candidate's closed form.
     """
+    X, c0, E = _as_tensor(X, "X"), _as_tensor(c0, "c0"), _as_tensor(E, "E")
+    if X.ndim != 2 or X.shape[0] != 9:
+        raise ValueError(f"X must be (9, b) [M6; c] per problem, got {tuple(X.shape)}")
+    if tuple(c0.shape) != (X.shape[1],):
+        raise ValueError(f"c0 must be ({X.shape[1]},) to match X, got {tuple(c0.shape)}")
+    if E.ndim != 2 or E.shape[0] != 3:
+        raise ValueError(f"E must be one shared cone (3, N_f), got {tuple(E.shape)}")
+    _same_kind(X, "X", c0=c0, E=E)
     sd = X.dtype if select_dtype is None else select_dtype
-    Es = E.to(sd)
-    K = _shared_cone_consts(E if Es.dtype == E.dtype else _cast_edges(E, sd), False)
+    K = _shared_cone_consts(E if sd == E.dtype else _cast_edges(E, sd), False)
     b = X.shape[1]
     step = 2 * _cone_chunk(sd)  # no refinement/certificate: a smaller working set
     N = E.shape[-1]

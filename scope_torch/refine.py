@@ -56,10 +56,10 @@ from typing import Any
 import torch
 
 from . import geometry as geo
-from .cpf import ContactBelief, measurement_weight
+from .cpf import ContactBelief, measurement_weight, shared_cone_edges
 from .grasp import finger_centres, grasp_valid
-from .losses import contact_consistency, force_alignment, penetration_smooth
-from .nnls import cone_nnls_from_frame, friction_cone_edges
+from .losses import contact_consistency, force_alignment, penetration_smooth, point_clusters
+from .nnls import cone_nnls_from_frame
 from .resample import normalize_log_weights
 
 __all__ = [
@@ -291,18 +291,6 @@ def _batch_view(t: torch.Tensor, nb: int, extra: int) -> torch.Tensor:
     return t.reshape(*t.shape[:nb], *([1] * extra), *t.shape[nb:])
 
 
-_EDGES: dict[tuple, torch.Tensor] = {}
-
-
-def _edges(mu: float, n_f: int, dtype: torch.dtype, device: Any) -> torch.Tensor:
-    """The cone's edges, one tensor per (mu, N_f, dtype, device), so that the NNLS's cached
-    cone constants are reused across the refinement's many calls."""
-    key = (float(mu), int(n_f), dtype, str(device))
-    if key not in _EDGES:
-        _EDGES[key] = friction_cone_edges(mu, n_f, dtype=dtype, device=device)
-    return _EDGES[key]
-
-
 def _refit(
     m: Any,
     T_eo: torch.Tensor,
@@ -320,7 +308,7 @@ def _refit(
     w = _batch_view(m.wrench, nb, 2)
     weight = measurement_weight(m.wrench_cov)
     weight = _batch_view(weight, nb, 2)
-    edges = _edges(scfg.mu, scfg.n_f, r_e.dtype, r_e.device)
+    edges = shared_cone_edges(scfg.mu, scfg.n_f, r_e.dtype, r_e.device)
     res = cone_nnls_from_frame(R_c, r_e, edges, w, weight, check=False, certify=False)
     log_w = normalize_log_weights(scfg.spread * res.cost / scfg.qp_scale)
     f_e = (R_c @ res.force[..., None])[..., 0]
@@ -714,44 +702,6 @@ def _family_samples(
     return u, ok, T, log_range, chord
 
 
-def _deepest(
-    obj: Any, T_rel: torch.Tensor, pts: torch.Tensor, mask: torch.Tensor, chunk: int = 16
-) -> torch.Tensor:
-    """``(...)`` depth (m, >= 0) of the deepest of ``pts (P, 3)`` placed by ``T_rel (..., 4, 4)``
-    inside ``obj``, for the placements where ``mask (...)`` (0 elsewhere).
-
-    Only what can be inside is looked up: the points are cut into chunks along their principal
-    axis, a chunk is placed only if its bounding sphere meets the object's bounding box, and
-    only its points inside the box are passed to the SDF (a point outside the box is outside
-    the mesh).
-    """
-    P = pts.shape[0]
-    axis = torch.linalg.svd(pts - pts.mean(0), full_matrices=False).Vh[0]
-    order = (pts @ axis).argsort()
-    n_chunks = -(-P // chunk)
-    order = torch.cat((order, order[-1:].expand(n_chunks * chunk - P)))
-    groups = pts[order].reshape(n_chunks, chunk, 3)
-    centre = groups.mean(1)  # (G, 3)
-    radius = (groups - centre[:, None]).norm(dim=-1).amax(1)  # (G,)
-    lo, hi = obj.bounds[0].to(pts), obj.bounds[1].to(pts)
-    shape = mask.shape
-    T_flat = T_rel.expand(*shape, 4, 4).reshape(-1, 4, 4)
-    c = geo.transform_points(T_flat, centre)  # (S, G, 3)
-    gap = (torch.maximum(lo - c, c - hi).clamp(min=0)).norm(dim=-1)  # sphere centre to box
-    near = (gap < radius) & mask.reshape(-1, 1)
-    depth = torch.zeros(T_flat.shape[0], dtype=pts.dtype, device=pts.device)
-    si, gi = near.nonzero(as_tuple=True)
-    if si.numel():
-        p = geo.transform_points(T_flat[si], groups[gi])  # (n, chunk, 3)
-        inside = ((p > lo) & (p < hi)).all(-1)
-        if bool(inside.any()):
-            d, _ = obj.sdf(p[inside], compute_grad=False)
-            dd = torch.zeros(inside.shape, dtype=pts.dtype, device=pts.device)
-            dd[inside] = (-d).clamp(min=0)
-            depth = depth.scatter_reduce(0, si, dd.amax(-1), reduce="amax")
-    return depth.reshape(shape)
-
-
 def family_means(
     event: Any,
     xzt: dict[str, torch.Tensor],
@@ -811,7 +761,7 @@ def family_means(
         @ T_w0["poker"][..., None, :, :],
     }
     for k in OBJECTS:
-        deep = _deepest(event.tool.object, T_rel[k], pen, oks[k])
+        deep = point_clusters(pen).deepest(T_rel[k], event.tool.object, oks[k])
         oks[k] = oks[k] & (deep < rc.family_pen_tol)
         oks[k][..., 0] = True
     means, accepted = {}, {}

@@ -28,7 +28,7 @@ from . import geometry as geo
 from .cpf import ContactBelief, CPFConfig, CPFGrasp
 from .events import ContactEvent, check_covariance
 from .grasp import grasp_valid
-from .losses import LOSS_NAMES, all_pairs, penetration_count, scope_score
+from .losses import LOSS_NAMES, all_pairs, point_clusters, scope_score
 from .resample import low_variance_resample, normalize_log_weights
 
 __all__ = ["ScopeConfig", "Scope", "ScopeResult", "PoseBelief", "se2_weighted_mean", "best_pairs"]
@@ -411,7 +411,7 @@ class Scope:
             # poker surface points in the tool's frame, for every pair: (*B, Np, Nt, M, 3)
             T_rel = geo.invert(T_wt)[..., None, :, :, :] @ T_wp[..., :, None, :, :]
             del B
-            n_pp = _penetration_counter(pen_pts).count(T_rel, event.tool.object)
+            n_pp = point_clusters(pen_pts).count_inside(T_rel, event.tool.object)
             out["penetration"] = (n_pp - c.eps_pp).clamp(min=0)  # penetration_loss of N_PP
         return out
 
@@ -544,86 +544,6 @@ class Scope:
             config=c,
             elapsed_s=time.perf_counter() - t0,
         )
-
-
-class _PenetrationCounter:
-    """N_PP for many rigid placements of one point set, without querying far points.
-
-    The points are grouped into cells of ``cell`` metres, each with a bounding sphere. For
-    placements ``T_rel (..., 4, 4)`` (points into the tool's frame), a cluster is tested only
-    if its sphere comes within one SDF grid cell of the tool mesh's bounding box; only its
-    points there are looked up. A point farther than one grid cell outside the box sits in a
-    cell whose eight nodes are all outside the mesh, where the trilinear SDF is positive, so
-    the count of negative values equals that of a query of every point (tested).
-    """
-
-    def __init__(self, pts: torch.Tensor, cell: float = 0.01) -> None:
-        self.points = pts
-        key = torch.floor((pts - pts.amin(0)) / cell).long()
-        _, cid = torch.unique(key, dim=0, return_inverse=True)
-        n_c = int(cid.max()) + 1
-        order = torch.argsort(cid, stable=True)
-        counts = torch.bincount(cid, minlength=n_c)
-        p_max = int(counts.max())
-        slot = torch.arange(pts.shape[0]) - torch.repeat_interleave(
-            torch.cumsum(counts, 0) - counts, counts
-        )
-        members = torch.zeros(n_c, p_max, dtype=torch.long)
-        mask = torch.zeros(n_c, p_max, dtype=torch.bool)
-        members[cid[order], slot] = order
-        mask[cid[order], slot] = True
-        self.members, self.mask = members, mask
-        centre = torch.zeros(n_c, 3, dtype=pts.dtype).index_add_(0, cid, pts) / counts[:, None]
-        self.centres = centre
-        self.radii = torch.zeros(n_c, dtype=pts.dtype).scatter_reduce_(
-            0, cid, (pts - centre[cid]).norm(dim=-1), reduce="amax"
-        )
-
-    def count(self, T_rel: torch.Tensor, tool: Any) -> torch.Tensor:
-        """``(...)`` number of points inside ``tool`` for every placement ``T_rel (..., 4, 4)``."""
-        bounds = getattr(tool, "bounds", None)
-        res = getattr(tool, "resolution", None)
-        pts = self.points.to(T_rel)
-        if bounds is None or res is None:  # a user SDF without bounds: query everything
-            d, _ = tool.sdf(geo.transform_points(T_rel, pts), compute_grad=False)
-            return penetration_count(d)
-        b = torch.as_tensor(bounds).to(T_rel)
-        pad = 1.001 * float(res)
-        lo, hi = b[0] - pad, b[1] + pad
-        batch = T_rel.shape[:-2]
-        c = geo.transform_points(T_rel, self.centres.to(T_rel))  # (..., C, 3)
-        gap = (lo - c).clamp(min=0) + (c - hi).clamp(min=0)
-        near = gap.square().sum(-1) <= self.radii.to(T_rel).square()  # (..., C)
-        n_pp = torch.zeros(batch, dtype=T_rel.dtype, device=T_rel.device)
-        hit = near.reshape(-1, near.shape[-1]).nonzero()  # (K, 2): placement, cluster
-        if hit.shape[0] == 0:
-            return n_pp
-        Tf = T_rel.reshape(-1, 4, 4)[hit[:, 0]]  # (K, 4, 4)
-        members = self.members.to(T_rel.device)[hit[:, 1]]  # (K, P)
-        valid = self.mask.to(T_rel.device)[hit[:, 1]]
-        q = geo.transform_points(Tf, pts[members])  # (K, P, 3)
-        inside_box = valid & ((q >= lo) & (q <= hi)).all(-1)
-        k_idx, p_idx = inside_box.nonzero(as_tuple=True)
-        if k_idx.numel() == 0:
-            return n_pp
-        d, _ = tool.sdf(q[k_idx, p_idx], compute_grad=False)
-        neg = (d < 0).to(T_rel.dtype)
-        return n_pp.reshape(-1).index_add_(0, hit[k_idx, 0], neg).reshape(batch)
-
-
-_COUNTERS: dict[tuple, _PenetrationCounter] = {}
-
-
-def _penetration_counter(pts: torch.Tensor) -> _PenetrationCounter:
-    """A cached counter for one penetration point set (keyed by its content)."""
-    p = pts.detach().to("cpu", torch.float64)
-    key = (tuple(p.shape), hash(p.numpy().tobytes()))
-    hit = _COUNTERS.get(key)
-    if hit is None or not torch.equal(hit.points, p):
-        if len(_COUNTERS) > 16:
-            _COUNTERS.clear()
-        hit = _COUNTERS[key] = _PenetrationCounter(p)
-    return hit
 
 
 def _log_evidence(b: ContactBelief, c: ScopeConfig) -> torch.Tensor:

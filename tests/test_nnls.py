@@ -811,6 +811,12 @@ def test_cone_nnls_gram_matches_scipy():
     assert err.max() < 1e-4, f"max rel err {err.max():.2e}"
     exact = cone_nnls_from_frame(R, p, E, w, W)
     torch.testing.assert_close(cost, exact.cost, rtol=1e-6, atol=1e-9 * float(bn2.max()))
+    with pytest.raises(ValueError, match="X must be"):
+        NN.cone_nnls_gram(X[:6], c0, E)
+    with pytest.raises(ValueError, match="c0 must be"):
+        NN.cone_nnls_gram(X, c0[:-1], E)
+    with pytest.raises(ValueError, match="E must be"):
+        NN.cone_nnls_gram(X, c0, E[None])
     # float32 selection, float64 cost of the selected force: the error is second order in
     # the float32 rounding of alpha, ~eps32^2 |W^1/2 w|^2, and never below the optimum
     _, _, c32 = NN.cone_nnls_gram(X, c0, E, select_dtype=torch.float32)

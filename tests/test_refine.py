@@ -8,12 +8,12 @@ import torch
 
 from scope_torch import geometry as geo
 from scope_torch import sim
+from scope_torch.losses import point_clusters
 from scope_torch.refine import (
     PairContacts,
     RefineConfig,
     _box_chord,
     _cone_interval,
-    _deepest,
     _family_samples,
     eval_refine,
     family_means,
@@ -279,7 +279,7 @@ def test_deepest_point_matches_brute_force(events):
     T = geo.se2_to_matrix(xzt)
     T[..., :3, 3] += torch.tensor([0.0, 0.0, -0.05], dtype=D)  # the rod across the tool
     mask = torch.rand(3, 40, generator=gen) < 0.8
-    got = _deepest(tool, T, pts, mask)
+    got = point_clusters(pts).deepest(T, tool, mask)
     d, _ = tool.sdf(geo.transform_points(T, pts), compute_grad=False)
     want = torch.where(mask, (-d).clamp(min=0).amax(-1), torch.zeros_like(got))
     assert bool((want > 0).any()) and bool((want == 0).any())

@@ -195,8 +195,6 @@ def test_initialisation_refuses_a_box_with_almost_no_valid_grasp(event):
 def test_penetration_counter_equals_querying_every_point(event):
     """N_PP from the clustered counter (far points are never queried) equals the count over
     a query of every point, on placements that overlap the tool by various amounts."""
-    from scope_torch.scope import _penetration_counter
-
     poker, tool = event.poker.object, event.tool.object
     pts = poker.surface_points.to(D)
     g = torch.Generator().manual_seed(0)
@@ -209,7 +207,7 @@ def test_penetration_counter_equals_querying_every_point(event):
     R = geo.rot_y(th)
     shift = target - (R @ tip) + 0.01 * torch.randn(n, 3, generator=g, dtype=D)
     T = geo.make_transform(R, shift).reshape(6, 10, 4, 4)
-    got = _penetration_counter(pts).count(T, tool)
+    got = losses.point_clusters(pts).count_inside(T, tool)
     d, _ = tool.sdf(geo.transform_points(T, pts), compute_grad=False)
     ref = losses.penetration_count(d)
     assert torch.equal(got, ref)
