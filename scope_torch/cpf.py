@@ -390,6 +390,24 @@ class _MultiSnapper:
         self._long = {"cell_nearest": torch.cat(cells), "knn": torch.cat(knn, 0)}
         self._cache: dict[tuple, tuple[torch.Tensor, ...]] = {}
 
+    def kernel_tables(self, dtype: torch.dtype) -> tuple[Any, ...]:
+        """The lookup tables in the fast kernel's layout (CPU): ``(neg_lo (n_obj, 3), top
+        (n_obj, 3), strides (n_obj, 3) float64, cell_start (n_obj,) float64, cell_nearest, knn,
+        1 / cell)``, the same numbers :meth:`snap` uses."""
+        key = ("kernel", dtype)
+        if key not in self._cache:
+            f = self._f64
+            self._cache[key] = (
+                f["neg_lo"][:, 0, :].to(dtype).contiguous(),
+                f["top"][:, 0, :].to(dtype).contiguous(),
+                f["strides"][:, :, 0].contiguous(),
+                f["cell_start"][:, 0, 0].contiguous(),
+                self._long["cell_nearest"].contiguous(),
+                self._long["knn"].contiguous(),
+                1.0 / self.cell,
+            )
+        return self._cache[key]
+
     def snap(self, x: torch.Tensor) -> torch.Tensor:
         key = (x.dtype, str(x.device))
         if key not in self._cache:
@@ -445,6 +463,20 @@ def _lockstep_tables(objs: list[Any], use_contact_region: bool) -> dict[str, Any
     }
     cache[key] = out
     return out
+
+
+def _fast_kernels(w: torch.Tensor, weight: torch.Tensor, T: torch.Tensor, history: bool) -> Any:
+    """The fast kernels (:mod:`scope_torch.fast`) if they serve this run, else None (eager):
+    CPU float32/float64, a diagonal wrench weight, no per-step history, no gradients."""
+    if history or w.device.type != "cpu" or weight.dim() != w.dim():
+        return None
+    if w.dtype not in (torch.float32, torch.float64):
+        return None
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (w, weight, T)):
+        return None
+    from . import fast
+
+    return fast.kernels() if fast.enabled() else None
 
 
 _IA = (0, 0, 0, 1, 1, 2)
@@ -746,7 +778,8 @@ class CPFGrasp:
         motion = torch.stack([d.motion for d in draws], nb + 1)  # (S, *batch, n_obj, N, 3)
         res_u = torch.stack([d.resample for d in draws], nb + 1)  # (S, *batch, n_obj)
 
-        use_table = self._use_table(sizes)
+        kern = _fast_kernels(w, weight, T, c.record_history)
+        use_table = kern is None and self._use_table(sizes)
         table = None
         if use_table or c.init == "scored":
             table = _cost_table(tab, T, w, weight, edges, nb)  # (*batch, R_total)
@@ -783,10 +816,38 @@ class CPFGrasp:
             alpha, f_c, cost = grasp_wrench_fit(R_c, r_e, w_p, weight_p, edges)
             return R_c, r_e, f_c, cost
 
+        if kern is not None:  # every step of every row in one fused call (scope_torch.fast)
+            rows = math.prod(batch) * n_obj
+            K = edges.consts(dtype)
+            out_k = kern.cpf_filter(
+                pts,
+                frames,
+                K["E"].contiguous(),
+                K["nrm"].contiguous(),
+                *snapper.kernel_tables(dtype),
+                torch.tensor(starts),
+                torch.tensor(sizes),
+                torch.arange(n_obj).repeat(math.prod(batch)),
+                T[..., :3, :3].reshape(rows, 9).contiguous(),
+                T[..., :3, 3].reshape(rows, 3).contiguous(),
+                w.reshape(rows, 6).contiguous(),
+                weight.reshape(rows, 6).contiguous(),
+                idx.reshape(rows, c.n_particles).contiguous(),
+                offsets.reshape(c.n_steps, rows, c.n_particles, 3).contiguous(),
+                positions.reshape(c.n_steps, rows, c.n_particles).contiguous(),
+                float(c.spread),
+                float(c.qp_scale),
+                bool(c.step_size > 0),
+            )
+            idx, f_c, cost, log_w = (
+                t.reshape(*shape, *t.shape[2:]) for t in out_k
+            )
+            R_c = R_eo @ _rows(frames, idx)
+            r_e = (R_eo @ _rows(pts, idx)[..., None])[..., 0] + p_eo
         # The loop is the hot path (n_steps sequential steps): a few tensor ops per step for
         # every particle of every hypothesis of every object; low-variance resampling and the
         # normalisation are written inline (the weights are finite here: the QP costs are).
-        for step in range(c.n_steps):
+        for step in range(c.n_steps if kern is None else 0):
             if step > 0:
                 cdf = log_w.exp().cumsum(-1)
                 cdf = cdf / cdf[..., -1:]

@@ -234,6 +234,7 @@ class PointClusters:
         self.radii = torch.zeros(n_c, dtype=pts.dtype).scatter_reduce_(
             0, cid, (pts - self.centres[cid]).norm(dim=-1), reduce="amax"
         )
+        self._fast: dict[torch.dtype, tuple[torch.Tensor, ...]] = {}  # the kernel's layout
 
     def sdf_where_below_possible(
         self,
@@ -296,11 +297,71 @@ class PointClusters:
         mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``(...)``: the summed weights (areas) of the points whose SDF in ``obj`` is below
-        ``threshold`` (m) per placement (0 where ``mask`` is False)."""
+        ``threshold`` (m) per placement (0 where ``mask`` is False). On the CPU this is one
+        fused kernel call (:mod:`scope_torch.fast`) where it is available: the same clusters,
+        box test and trilinear SDF, point by point."""
+        fast_out = self._area_below_fast(T_rel, obj, threshold, mask)
+        if fast_out is not None:
+            return fast_out
         place, point, d, batch = self.sdf_where_below_possible(T_rel, obj, mask, threshold)
         w = self.weights.to(device=T_rel.device, dtype=T_rel.dtype)[point]
         n = torch.zeros(math.prod(batch), dtype=T_rel.dtype, device=T_rel.device)
         return n.index_add_(0, place, (d < threshold).to(T_rel.dtype) * w).reshape(batch)
+
+    def _area_below_fast(
+        self, T_rel: torch.Tensor, obj: Any, threshold: float, mask: torch.Tensor | None
+    ) -> torch.Tensor | None:
+        grid = getattr(obj, "_grid_flat", None)
+        bounds = getattr(obj, "bounds", None)
+        if (
+            grid is None
+            or bounds is None
+            or T_rel.device.type != "cpu"
+            or grid.device.type != "cpu"
+            or T_rel.dtype not in (torch.float32, torch.float64)
+        ):
+            return None
+        from . import fast
+
+        kern = fast.kernels() if fast.enabled() else None
+        if kern is None:
+            return None
+        batch = tuple(T_rel.shape[:-2]) if mask is None else tuple(mask.shape)
+        dt = T_rel.dtype
+        consts = self._fast.get(dt)
+        if consts is None:
+            consts = self._fast[dt] = (
+                self.points.to(dt).contiguous(),
+                self.weights.to(dt).contiguous(),
+                self.centres.to(dt).contiguous(),
+                self.radii.to(dt).contiguous(),
+                self.members.contiguous(),
+                self.mask.sum(1).contiguous(),
+            )
+        lo, hi, _, top, _ = obj._consts(dt)
+        b = torch.as_tensor(bounds).to(dt)
+        pad = 1.001 * float(obj.resolution) + max(float(threshold), 0.0)
+        T_flat = T_rel.detach().expand(*batch, 4, 4).reshape(-1, 4, 4).contiguous()
+        pm = (
+            torch.empty(0, dtype=torch.bool)
+            if mask is None
+            else mask.reshape(-1).to(torch.bool).contiguous()
+        )
+        out = kern.area_below(
+            T_flat,
+            *consts,
+            pm,
+            grid,
+            lo.contiguous(),
+            hi.contiguous(),
+            top.contiguous(),
+            list(obj._strides),
+            1.0 / float(obj.resolution),
+            (b[0] - pad).contiguous(),
+            (b[1] + pad).contiguous(),
+            float(threshold),
+        )
+        return out.reshape(batch)
 
     def count_inside(self, T_rel: torch.Tensor, obj: Any) -> torch.Tensor:
         """``(...)``: how many points lie inside ``obj`` (SDF < 0) per placement."""
