@@ -32,6 +32,7 @@ from typing import Any
 
 import torch
 
+from . import fast
 from . import geometry as geo
 from .events import ArmMeasurement, check_covariance
 from .nnls import FrictionCone, cone_nnls_from_frame, cone_nnls_gram
@@ -474,8 +475,6 @@ def _fast_kernels(w: torch.Tensor, weight: torch.Tensor, T: torch.Tensor, histor
         return None
     if torch.is_grad_enabled() and any(t.requires_grad for t in (w, weight, T)):
         return None
-    from . import fast
-
     return fast.kernels() if fast.enabled() else None
 
 
@@ -819,7 +818,8 @@ class CPFGrasp:
         if kern is not None:  # every step of every row in one fused call (scope_torch.fast)
             rows = math.prod(batch) * n_obj
             K = edges.consts(dtype)
-            out_k = kern.cpf_filter(
+            out_k = fast.call(
+                "cpf_filter",
                 pts,
                 frames,
                 K["E"].contiguous(),

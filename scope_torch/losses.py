@@ -15,6 +15,7 @@ from typing import Any
 
 import torch
 
+from . import fast
 from . import geometry as geo
 
 __all__ = [
@@ -321,10 +322,7 @@ class PointClusters:
             or T_rel.dtype not in (torch.float32, torch.float64)
         ):
             return None
-        from . import fast
-
-        kern = fast.kernels() if fast.enabled() else None
-        if kern is None:
+        if not fast.enabled():
             return None
         batch = tuple(T_rel.shape[:-2]) if mask is None else tuple(mask.shape)
         dt = T_rel.dtype
@@ -347,7 +345,8 @@ class PointClusters:
             if mask is None
             else mask.reshape(-1).to(torch.bool).contiguous()
         )
-        out = kern.area_below(
+        out = fast.call(
+            "area_below",
             T_flat,
             *consts,
             pm,

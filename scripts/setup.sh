@@ -6,15 +6,21 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 extras="${1:-}"
 
-# pytorch-volumetric imports open3d, which needs libusb-1.0 from the system.
-if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
-  if [ "$(id -u)" -eq 0 ]; then
-    apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0
-  else
-    sudo apt-get update -qq
-    sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0
-  fi
+# System packages: pytorch-volumetric imports open3d, which needs libusb-1.0; the fast path
+# (scope_torch.fast) compiles a C++ extension once, which needs a C++ compiler and Python's
+# headers (without them scope_torch runs its eager path, with the same results, slower).
+need=()
+ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || need+=(libusb-1.0-0)
+command -v g++ >/dev/null 2>&1 || need+=(g++)
+python3 - <<'PY' || need+=(python3-dev)
+import os, sys, sysconfig
+sys.exit(0 if os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")) else 1)
+PY
+if [ "${#need[@]}" -gt 0 ]; then
+  sudo_=""
+  [ "$(id -u)" -eq 0 ] || sudo_="sudo"
+  $sudo_ apt-get update -qq
+  $sudo_ env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}"
 fi
 
 [ -x .venv/bin/python ] || python3 -m venv .venv
@@ -29,4 +35,7 @@ if [ -n "$extras" ]; then
 else
   .venv/bin/pip install -q -c "$lock" -e .
 fi
+# Build (or load from $SCOPE_TORCH_CACHE) the fast path's C++ kernels once, here, so that the
+# first estimator call does not pay for the compile; a failure only means the eager path.
+.venv/bin/python -c "from scope_torch import fast; i = fast.build_info(); print('scope_torch.fast:', 'built/loaded in %.1f s' % i['load_s'] if i['available'] else 'unavailable (eager path): %s' % i['error'])"
 echo "scope_torch installed in .venv (releases from $lock)"

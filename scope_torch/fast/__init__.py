@@ -31,11 +31,21 @@ from typing import Any
 
 from .._paths import cache_dir
 
-__all__ = ["available", "enabled", "use_fast", "build_info", "kernels"]
+__all__ = [
+    "available",
+    "enabled",
+    "use_fast",
+    "build_info",
+    "kernels",
+    "kernel_threads",
+    "set_kernel_threads",
+    "call",
+]
 
 _SRC = Path(__file__).with_name("csrc") / "cpf_kernels.cpp"
 _state: dict[str, Any] = {"module": None, "tried": False, "error": None, "load_s": None}
 _override: list[bool | None] = [None]
+_threads: list[int | None] = [None]
 
 
 def _env_on() -> bool:
@@ -43,8 +53,18 @@ def _env_on() -> bool:
 
 
 def _build() -> Any:
+    import shutil
+
     import torch
     from torch.utils import cpp_extension
+
+    if shutil.which("ninja") is None:  # the PyPI ninja's binary, when .venv/bin is not on PATH
+        try:
+            import ninja
+
+            os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
+        except ImportError:
+            pass
 
     src = _SRC.read_bytes()
     flags = ["-O3", "-ffp-contract=off", "-fopenmp", "-std=c++17"]
@@ -109,6 +129,60 @@ def use_fast(on: bool | None = True):
     prev = _override[0]
     _override[0] = None if on is None else bool(on)
     return _restore(prev)
+
+
+def kernel_threads() -> int:
+    """Threads the kernels run on: :func:`set_kernel_threads`, else ``$SCOPE_TORCH_KERNEL_THREADS``,
+    else every core this process may use (``os.sched_getaffinity``, capped by
+    ``$OMP_NUM_THREADS`` when set).
+
+    The rule, from measurements on 1 and 2 cores (docs/results.md): a kernel's rows (pose
+    hypotheses x objects) are independent, so it scales with cores (1.9x on 2 cores), while
+    the eager ops around it are small and run fastest on one thread (``ScopeConfig.num_threads``
+    keeps its default 1); each kernel call switches to this count and back."""
+    if _threads[0] is not None:
+        return _threads[0]
+    env = os.environ.get("SCOPE_TORCH_KERNEL_THREADS")
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            raise ValueError(
+                f"SCOPE_TORCH_KERNEL_THREADS must be a positive integer, got {env!r}"
+            ) from None
+        if n < 1:
+            raise ValueError(f"SCOPE_TORCH_KERNEL_THREADS must be a positive integer, got {env!r}")
+        return n
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    omp = os.environ.get("OMP_NUM_THREADS", "")
+    if omp.isdigit() and int(omp) > 0:
+        n = min(n, int(omp))
+    return max(1, n)
+
+
+def set_kernel_threads(n: int | None) -> None:
+    """Set the kernels' thread count for this process (``None``: back to the default rule)."""
+    if n is not None and (not isinstance(n, int) or n < 1):
+        raise ValueError(f"set_kernel_threads needs a positive integer or None, got {n!r}")
+    _threads[0] = n
+
+
+def call(name: str, *args: Any) -> Any:
+    """Run kernel ``name`` at :func:`kernel_threads` threads (torch's count is restored)."""
+    import torch
+
+    fn = getattr(kernels(), name)
+    n, before = kernel_threads(), torch.get_num_threads()
+    if n == before:
+        return fn(*args)
+    torch.set_num_threads(n)
+    try:
+        return fn(*args)
+    finally:
+        torch.set_num_threads(before)
 
 
 def build_info() -> dict[str, Any]:
