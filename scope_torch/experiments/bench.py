@@ -1,9 +1,16 @@
 """``scope-torch bench``: how fast scope_torch is, and how fast the authors' way is, in one run.
 
-What is timed (median of repeated runs after a warm-up, at the thread count in use):
+What is timed (median of repeated runs after a warm-up; SCOPE's eager ops on
+``ScopeConfig.num_threads`` threads (1), the fused kernels of :mod:`scope_torch.fast` on
+``--threads`` threads, default every core):
 
-* **NNLS problems per second**: the friction-cone fit ``cone_nnls_from_frame`` (what CPFGrasp
-  calls) and the general active-set ``nnls`` on the same problems (m = 6 rows, n = N_f = 8
+* **the fast path**: whether its kernels are available, how long their first build or cached
+  load took (the first-call cost), and the first SCOPE call of the process against the
+  steady state; one trial with the fast path switched off (the eager path) in the same run;
+  one trial and batched trials at every kernel thread count from 1 to the core count.
+* **NNLS problems per second**: the friction-cone fit ``cone_nnls_from_frame`` (eager,
+  certified, differentiable), the fused kernel ``fast.cone_fit`` (what CPFGrasp's loop runs)
+  and the general active-set ``nnls`` on the same problems (m = 6 rows, n = N_f = 8
   unknowns), float32 and float64, in one large batch; and the latency of one call at the size
   of one CPFGrasp step of one SCOPE trial (N_opp x N_clp problems).
 * **one CPFGrasp step** of one object at SCOPE's shape (N_opp pose hypotheses x N_clp
@@ -28,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import platform
 import statistics
 import time
@@ -38,10 +46,16 @@ from typing import Any
 
 import torch
 
+from .. import fast, sim
 from .. import geometry as geo
-from .. import sim
 from ..cpf import CPFGrasp
-from ..nnls import cone_nnls_from_frame, contact_wrench_basis, friction_cone_edges, nnls
+from ..nnls import (
+    FrictionCone,
+    cone_nnls_from_frame,
+    contact_wrench_basis,
+    friction_cone_edges,
+    nnls,
+)
 from ..progress import progress
 from ..scope import Scope, ScopeConfig
 from .common import (
@@ -189,6 +203,15 @@ def _bench_nnls(event: Any, cfg: Any, n: int, repeats: int, device: torch.device
             device,
         )
         rates["cone_nnls_from_frame"][name] = n / t
+        if fast.enabled() and device.type == "cpu":
+            cone = FrictionCone(edges=E)
+            t, _, _ = _timed(
+                lambda R=R, p=p, w=w, W=W, cone=cone: fast.cone_fit(R, p, cone, w, W),
+                repeats,
+                1,
+                device,
+            )
+            rates.setdefault("fast.cone_fit", {})[name] = n / t
         A = contact_wrench_basis(R[:n_gen], p[:n_gen]) @ E
         t, _, _ = _timed(
             lambda A=A, w=w, W=W: nnls(
@@ -472,6 +495,12 @@ def run_bench(
 
     dev = resolve_device(device)
     n_threads = set_threads(threads)
+    if threads is not None:
+        fast.set_kernel_threads(int(threads))
+    t_fast = time.perf_counter()
+    fast_info = fast.build_info()  # builds or loads the kernels: the fast path's first call
+    fast_info["first_call_s"] = time.perf_counter() - t_fast
+    fast_info["kernel_threads"] = fast.kernel_threads()
     trials = trials or (10 if quick else 100)
     solves = solves or (50 if quick else 200)
     repeats = repeats or (1 if quick else 3)
@@ -488,6 +517,8 @@ def run_bench(
         "python": platform.python_version(),
         "quick": bool(quick),
         "repeats": repeats,
+        "fast": fast_info,
+        "eager_threads": cfg.num_threads,
         "config": {
             k: (list(v) if isinstance(v, tuple) else v)
             for k, v in asdict(cfg).items()
@@ -534,6 +565,10 @@ def run_bench(
     scope = Scope(cfg)
     _log(quiet, "bench: one SCOPE trial")
     try:
+        t_first = time.perf_counter()
+        scope.run(event, seed=seed)  # the process's first call: tables, SDF grids, clusters
+        _sync(dev)
+        info["scope_first_call_s"] = time.perf_counter() - t_first
         t, times, result = _timed(lambda: scope.run(event, seed=seed), repeats, 1, dev)
     except (RuntimeError, ValueError) as e:
         if dev.type == "cpu":
@@ -546,6 +581,15 @@ def run_bench(
         return info
     info["scope_trial_s"] = t
     info["scope_trial_times_s"] = times
+    if fast.enabled() and dev.type == "cpu":
+        with fast.use_fast(False):
+            t_e, times_e, res_e = _timed(lambda: scope.run(event, seed=seed), repeats, 1, dev)
+        info["scope_trial_eager_s"] = t_e
+        info["scope_trial_eager_times_s"] = times_e
+        info["fast_speedup"] = t_e / t
+        info["fast_same_particles"] = all(
+            torch.equal(result.particles[k], res_e.particles[k]) for k in ("poker", "tool")
+        )
     ev32 = event.to(dtype=torch.float32)
     t32, _, _ = _timed(lambda: scope.run(ev32, seed=seed), repeats, 1, dev)
     info["scope_trial_float32_s"] = t32
@@ -593,6 +637,9 @@ def run_bench(
 
         t_c, _, _ = _timed(chunked, 1 if trials >= 50 else repeats, 0, dev)
         info["chunked"] = {"chunk": chunk, "s": t_c, "trials_per_s": trials / t_c}
+
+    if fast.enabled() and dev.type == "cpu":
+        info["kernel_thread_sweep"] = _thread_sweep(cfg, events, seed, repeats, quiet)
 
     if touches and dev.type == "cpu":
         _log(quiet, "bench: several touches on a touch rig")
@@ -671,6 +718,37 @@ def run_bench(
     return info
 
 
+def _thread_sweep(cfg: Any, events: Any, seed: int, repeats: int, quiet: bool) -> dict:
+    """One trial and a batch of (up to) 20 trials at every kernel thread count from 1 to the
+    cores this process may use; the kernel thread setting is restored afterwards."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    saved = fast._threads[0]
+    default = fast.kernel_threads()
+    scope = Scope(cfg)
+    cpu = torch.device("cpu")
+    batch = events[: min(20, events.batch_shape[0])]
+    nb = batch.batch_shape[0]
+    out: dict[str, Any] = {"threads": [], "trial_s": [], "batch_trials_per_s": [], "batch": nb}
+    try:
+        for n in range(1, cores + 1):
+            fast.set_kernel_threads(n)
+            _log(quiet, f"bench: kernel threads {n}")
+            t1, _, _ = _timed(lambda: scope.run(events[0], seed=seed), repeats, 1, cpu)
+            tb, _, _ = _timed(lambda: scope.run_batch(batch, seed=seed), 1, 1, cpu)
+            out["threads"].append(n)
+            out["trial_s"].append(t1)
+            out["batch_trials_per_s"].append(nb / tb)
+    finally:
+        fast.set_kernel_threads(saved)
+    out["default"] = default
+    i_best = max(range(len(out["threads"])), key=lambda i: out["batch_trials_per_s"][i])
+    out["fastest_batched"] = out["threads"][i_best]
+    return out
+
+
 def _dominant(sc: dict[str, Any], cfg: Any) -> dict[str, Any]:
     sw = sc.get("n_opp")
     if not sw or cfg.n_opp not in sw["values"]:
@@ -684,9 +762,17 @@ def _dominant(sc: dict[str, Any], cfg: Any) -> dict[str, Any]:
 def format_bench(r: dict[str, Any]) -> str:
     """The benchmark as text (what ``scope-torch bench`` prints)."""
     c = r["config"]
+    fi = r.get("fast") or {}
     L = [
         f"scope_torch bench: {r['threads']} thread(s), torch {r['torch_version']}, "
         f"{r['cpu_model']}, device {r['device']}" + (" (quick)" if r["quick"] else ""),
+        (
+            f"fast path: kernels on {fi.get('kernel_threads')} thread(s), eager ops on "
+            f"{r.get('eager_threads')}; first call (build or cached load) "
+            f"{fi.get('first_call_s', float('nan')):.2f} s"
+            if fi.get("available")
+            else f"fast path unavailable (eager path): {fi.get('error')}"
+        ),
         f"config: N_clp {c['n_clp']}, N_opp {c['n_opp']}, N_cs {c['n_cs']}, N_os {c['n_os']}, "
         f"N_f {c['n_f']}"
         + (" (the paper's SCOPE table)" if r["paper_parameters"] else " (overridden)"),
@@ -709,7 +795,17 @@ def format_bench(r: dict[str, Any]) -> str:
         f"one CPFGrasp step ({r['cpfgrasp_step_shape']['hypotheses']} hypotheses x "
         f"{r['cpfgrasp_step_shape']['particles']} particles): {1e3 * r['cpfgrasp_step_s']:.2f} ms",
         f"one SCOPE trial:              {r['scope_trial_s']:.3f} s (median of "
-        f"{len(r['scope_trial_times_s'])} after a warm-up)",
+        f"{len(r['scope_trial_times_s'])} after a warm-up; range "
+        f"{min(r['scope_trial_times_s']):.3f}-{max(r['scope_trial_times_s']):.3f} s; first call "
+        f"of the process {r.get('scope_first_call_s', float('nan')):.3f} s)",
+        *(
+            [
+                f"  eager path (fast path off): {r['scope_trial_eager_s']:.3f} s -> fast path "
+                f"{r['fast_speedup']:.1f}x, same particles: {r['fast_same_particles']}"
+            ]
+            if "scope_trial_eager_s" in r
+            else []
+        ),
         f"{r['batched_trials']} trials batched (run_batch): {r['batched_s']:.1f} s = "
         f"{r['batched_trials_per_s']:.2f} trials/s ({r['batched_s'] / r['batched_trials']:.3f} "
         "s per trial)",
@@ -747,6 +843,18 @@ def format_bench(r: dict[str, Any]) -> str:
                 for x, q in zip(tc["select_s"], tc["select_over_trial"], strict=True)
             )
         )
+    sw = r.get("kernel_thread_sweep")
+    if sw:
+        L.append(
+            "kernel threads: "
+            + ", ".join(
+                f"{n}: trial {t:.3f} s, {q:.1f} trials/s batched ({sw['batch']})"
+                for n, t, q in zip(
+                    sw["threads"], sw["trial_s"], sw["batch_trials_per_s"], strict=True
+                )
+            )
+            + f"; default {sw['default']}, fastest batched {sw['fastest_batched']}"
+        )
     ref = r.get("reference")
     if ref:
         a = ref["agreement"]
@@ -768,8 +876,8 @@ def format_bench(r: dict[str, Any]) -> str:
                 else []
             ),
             f"  speed-up, float32 trial:   {r['speedup_float32']:8.0f}x",
-            f"  best: {r['speedup_best']:.0f}x (goal >= 3000x: "
-            + ("met)" if r["speedup_best"] >= 3000 else "not met)"),
+            f"  best: {r['speedup_best']:.0f}x (goal >= 10000x: "
+            + ("met)" if r["speedup_best"] >= 10000 else "not met)"),
             f"  cvxpy vs ours (cost) on the sampled problems: {a['within_1e-3']}/{a['n']} within "
             f"1e-3 relative, median |rel diff| {a['median_abs_rel_diff']:.1e}, max "
             f"{a['max_abs_rel_diff']:.1e}; ours lower on {a['ours_lower_by_more_than_1e-6']}, "

@@ -49,7 +49,12 @@ _threads: list[int | None] = [None]
 
 
 def _env_on() -> bool:
-    return os.environ.get("SCOPE_TORCH_FAST", "1").strip().lower() not in ("0", "false", "no", "off")
+    return os.environ.get("SCOPE_TORCH_FAST", "1").strip().lower() not in (
+        "0",
+        "false",
+        "no",
+        "off",
+    )
 
 
 def _build() -> Any:
@@ -195,3 +200,55 @@ def build_info() -> dict[str, Any]:
         "error": _state["error"],
         "source": str(_SRC),
     }
+
+
+def cone_fit(R: Any, p: Any, cone: Any, w: Any, weight: Any) -> tuple[Any, Any]:
+    """The friction-cone fit of :func:`scope_torch.nnls.cone_nnls_from_frame` for a shared cone
+    and a diagonal weight, in the fused kernel: ``(force (..., 3), cost (...))``, no ``alpha``,
+    no autograd, CPU float32/float64. The same closed-form candidates, without the refinement
+    step and the certificate (the kernel is what CPFGrasp's hot loop uses; agreement with the
+    eager solver is tested). ``R (..., 3, 3)``, ``p (..., 3)``, ``w (..., 6)``, ``weight
+    (..., 6)`` broadcast; ``cone`` a :class:`~scope_torch.nnls.FrictionCone`.
+
+    Raises RuntimeError where the kernels are unavailable (see :func:`available`)."""
+    import torch
+
+    from ..nnls import FrictionCone
+
+    if not isinstance(cone, FrictionCone):
+        raise TypeError(f"cone must be a scope_torch.nnls.FrictionCone, got {type(cone).__name__}")
+    ts = {"R": R, "p": p, "w": w, "weight": weight}
+    for k, t in ts.items():
+        if not isinstance(t, torch.Tensor):
+            raise TypeError(f"{k} must be a torch.Tensor, got {type(t).__name__}")
+        if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
+            raise ValueError(
+                f"{k} must be a CPU float32/float64 tensor, got {t.dtype} on {t.device}"
+            )
+        if t.dtype != R.dtype:
+            raise ValueError(f"{k} has dtype {t.dtype} but R has {R.dtype}; use one dtype")
+    for k, tail in (("R", (3, 3)), ("p", (3,)), ("w", (6,)), ("weight", (6,))):
+        if tuple(ts[k].shape[-len(tail) :]) != tail or ts[k].dim() < len(tail):
+            raise ValueError(
+                f"{k} must have shape (..., {', '.join(map(str, tail))}), got {tuple(ts[k].shape)}"
+            )
+    try:
+        batch = torch.broadcast_shapes(R.shape[:-2], p.shape[:-1], w.shape[:-1], weight.shape[:-1])
+    except RuntimeError as exc:
+        raise ValueError(f"batch dimensions of R, p, w, weight do not broadcast: {exc}") from None
+    if not available():
+        raise RuntimeError(f"scope_torch.fast kernels are unavailable: {_state['error']}")
+    K = cone.consts(R.dtype)
+    B = 1
+    for d in batch:
+        B *= d
+    force, cost = call(
+        "cone_fit_frames",
+        R.detach().expand(*batch, 3, 3).reshape(B, 9).contiguous(),
+        p.detach().expand(*batch, 3).reshape(B, 3).contiguous(),
+        K["E"].contiguous(),
+        K["nrm"].contiguous(),
+        w.detach().expand(*batch, 6).reshape(B, 6).contiguous(),
+        weight.detach().expand(*batch, 6).reshape(B, 6).contiguous(),
+    )
+    return force.reshape(*batch, 3), cost.reshape(batch)
