@@ -518,6 +518,26 @@ def _cost_table(
     """
     batch = T.shape[:nb]
     H = math.prod(batch)
+    if _fast_kernels(w, weight, T, False) is not None:  # one fused call per object
+        pts, _, frames, _ = _tables_as(tab, T.dtype, T.device)
+        K = edges.consts(T.dtype)
+        cols = []
+        for o, (st, sz) in enumerate(zip(tab["starts"], tab["sizes"], strict=True)):
+            To = T.select(nb, o).reshape(H, 4, 4)
+            cols.append(
+                fast.call(
+                    "cost_table",
+                    pts[st : st + sz].contiguous(),
+                    frames[st : st + sz].reshape(sz, 9).contiguous(),
+                    K["E"].contiguous(),
+                    K["nrm"].contiguous(),
+                    To[:, :3, :3].reshape(H, 9).contiguous(),
+                    To[:, :3, 3].contiguous(),
+                    w.select(nb, o).reshape(H, 6).contiguous(),
+                    weight.select(nb, o).reshape(H, 6).contiguous(),
+                )
+            )
+        return torch.cat(cols, 1).reshape(*batch, -1)
     Kq, Gc = _gram_consts(tab, T.dtype, T.device)
     Xs, c0s, blocks = [], [], []
     for o, (st, sz) in enumerate(zip(tab["starts"], tab["sizes"], strict=True)):  # objects
@@ -839,9 +859,7 @@ class CPFGrasp:
                 float(c.qp_scale),
                 bool(c.step_size > 0),
             )
-            idx, f_c, cost, log_w = (
-                t.reshape(*shape, *t.shape[2:]) for t in out_k
-            )
+            idx, f_c, cost, log_w = (t.reshape(*shape, *t.shape[2:]) for t in out_k)
             R_c = R_eo @ _rows(frames, idx)
             r_e = (R_eo @ _rows(pts, idx)[..., None])[..., 0] + p_eo
         # The loop is the hot path (n_steps sequential steps): a few tensor ops per step for

@@ -584,6 +584,47 @@ class ObjectModel:
             grad = grad.reshape(*batch, 3).to(out_dtype)
         return d, grad
 
+    def min_sdf(self, T: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(values (...), index (...))``: for every placement ``T (..., 4, 4)`` (points into
+        this object's frame) the smallest SDF value over ``points (M, 3)`` and the index of a
+        point that attains it -- ``self.sdf(transform_points(T, points))[0].min(-1)`` without
+        forming the ``(..., M)`` values: one fused kernel call on the CPU where
+        :mod:`scope_torch.fast` is available (no autograd), the eager formula otherwise."""
+        if T.dim() < 2 or tuple(T.shape[-2:]) != (4, 4):
+            raise ValueError(f"T must have shape (..., 4, 4), got {tuple(T.shape)}")
+        if points.dim() != 2 or points.shape[-1] != 3:
+            raise ValueError(f"points must have shape (M, 3), got {tuple(points.shape)}")
+        from . import fast
+
+        grad = torch.is_grad_enabled() and (T.requires_grad or points.requires_grad)
+        if (
+            not grad
+            and T.device.type == "cpu"
+            and self.device.type == "cpu"
+            and T.dtype in (torch.float32, torch.float64)
+            and fast.enabled()
+        ):
+            if not bool(torch.isfinite(T).all()):
+                raise ValueError("min_sdf() got NaN or infinite placements")
+            lo, hi, _, top, _ = self._consts(T.dtype)
+            batch = T.shape[:-2]
+            v, i = fast.call(
+                "min_sdf",
+                T.reshape(-1, 4, 4).contiguous(),
+                points.to(T.dtype).contiguous(),
+                self._grid_flat,
+                lo.contiguous(),
+                hi.contiguous(),
+                top.contiguous(),
+                list(self._strides),
+                1.0 / self.resolution,
+            )
+            return v.reshape(batch), i.reshape(batch)
+        pts = points.to(T.dtype)
+        placed = pts @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
+        d, _ = self.sdf(placed, compute_grad=False)
+        return d.min(-1)
+
     def _consts(self, dt):
         c = self._consts_cache.get(dt)
         if c is None:

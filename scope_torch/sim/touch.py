@@ -111,6 +111,11 @@ class _Gap:
     def __call__(self, T_w_pe: torch.Tensor, detail: bool = False):
         """``T_w_pe (..., M, 4, 4)`` -> gap ``(..., M)`` (and the contact details)."""
         T_to_po = self.T_to_w[..., None, :, :] @ T_w_pe @ self.T_pe_po[..., None, :, :]
+        if not detail:  # the search: only the smallest gap per pose (a fused query on the CPU)
+            gap, _ = self.tool.min_sdf(T_to_po, self.pp)
+            if self.both:
+                gap = torch.minimum(gap, self.poker.min_sdf(geo.invert(T_to_po), self.tp)[0])
+            return gap
         pf = geo.transform_points(T_to_po, self.pp)  # (..., M, Np, 3) tool frame
         df, gf = self.tool.sdf(pf, compute_grad=detail)
         gap_f, i_f = df.min(-1)
@@ -122,8 +127,6 @@ class _Gap:
             dr, gr = self.poker.sdf(pr, compute_grad=detail)
             gap_r, i_r = dr.min(-1)
             gap = torch.minimum(gap_f, gap_r)
-        if not detail:
-            return gap
 
         def take(x, i):
             return x.gather(-2, i[..., None, None].expand(*i.shape, 1, x.shape[-1]))[..., 0, :]

@@ -489,11 +489,59 @@ torch::Tensor area_below(torch::Tensor T_rel, torch::Tensor pts, torch::Tensor w
   return out;
 }
 
+// For every placement T (S, 4, 4): the smallest SDF value over the points (M, 3) it places in
+// the object's frame, and the index of the point (ObjectModel.min_sdf).
+std::vector<torch::Tensor> min_sdf(torch::Tensor T_rel, torch::Tensor pts, torch::Tensor grid,
+                                   torch::Tensor glo, torch::Tensor ghi, torch::Tensor gtop,
+                                   std::vector<int64_t> strides, double inv_h) {
+  const int64_t S = T_rel.size(0), M = pts.size(0);
+  torch::Tensor val = torch::empty({S}, T_rel.options());
+  torch::Tensor arg = torch::empty({S}, T_rel.options().dtype(torch::kLong));
+  AT_DISPATCH_FLOATING_TYPES(T_rel.scalar_type(), "min_sdf", [&] {
+    using T = scalar_t;
+    Grid<T> g;
+    g.values = grid.data_ptr<float>();
+    for (int a = 0; a < 3; ++a) {
+      g.lo[a] = glo.data_ptr<T>()[a];
+      g.hi[a] = ghi.data_ptr<T>()[a];
+      g.top[a] = gtop.data_ptr<T>()[a];
+      g.strides[a] = strides[a];
+    }
+    g.inv_h = T(inv_h);
+    const T* Tr = T_rel.data_ptr<T>();
+    const T* X = pts.data_ptr<T>();
+    T* vo = val.data_ptr<T>();
+    int64_t* ao = arg.data_ptr<int64_t>();
+    at::parallel_for(0, S, 4, [&](int64_t s0, int64_t s1) {
+      for (int64_t s = s0; s < s1; ++s) {
+        const T* Mt = Tr + 16 * s;
+        T best = std::numeric_limits<T>::infinity();
+        int64_t bi = 0;
+        for (int64_t i = 0; i < M; ++i) {
+          const T* xp = X + 3 * i;
+          T q[3];
+          for (int a = 0; a < 3; ++a)
+            q[a] = (xp[0] * Mt[4 * a] + xp[1] * Mt[4 * a + 1] + xp[2] * Mt[4 * a + 2]) + Mt[4 * a + 3];
+          const T d = g(q);
+          if (d < best) {
+            best = d;
+            bi = i;
+          }
+        }
+        vo[s] = best;
+        ao[s] = bi;
+      }
+    });
+  });
+  return {val, arg};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("cpf_filter", &cpf_filter, "every CPFGrasp step of every row, fused");
   m.def("cost_table", &cost_table, "QP cost of every region sample under every hypothesis");
   m.def("area_below", &area_below, "penetrated area per placement (clustered SDF queries)");
+  m.def("min_sdf", &min_sdf, "smallest SDF value over placed points, per placement");
   m.def("cone_fit_frames", &cone_fit_frames, "friction-cone fit from contact frames");
 }
