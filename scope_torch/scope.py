@@ -109,9 +109,12 @@ class ScopeConfig:
         cpf_evaluate: how CPFGrasp computes particle costs, "auto" (default), "table" or
             "particles" (:class:`~scope_torch.cpf.CPFConfig`): the same filter either way; the
             cost tables make a trial several times faster.
-        num_threads: torch intra-op threads on the CPU during a run, restored afterwards
-            (default 1: SCOPE's tensors are small, and on a 2-core machine under load torch's
-            intra-op threading made a trial ~10x slower, measured); None keeps torch's setting.
+        num_threads: torch intra-op threads of the eager ops on the CPU during a run,
+            restored afterwards (default 1: those tensors are small, and on a 2-core machine
+            torch's intra-op threading made them slower, up to ~10x under load, measured); None
+            keeps torch's setting. The fused kernels of :mod:`scope_torch.fast` run on
+            :func:`scope_torch.fast.kernel_threads` threads (every core by default) whatever
+            this is.
         refine: optional refinement config (see scope_torch.refine), None for the paper's method.
         eta_prior: weight of an optional log-prior term of the pose prior (``Scope(config,
             prior)``) in the pair score, ``S_OPP -= eta_prior (log p(H_p) + log p(H_t))``

@@ -188,10 +188,32 @@ def _bench_md(b: dict[str, Any], fig: str | None) -> str:
         f"| one CPFGrasp step ({c['n_opp']} hypotheses x {c['n_clp']} particles) | "
         f"{1e3 * b['cpfgrasp_step_s']:.2f} ms |"
     )
+    ts = b.get("scope_trial_times_s") or [b["scope_trial_s"]]
     L.append(
         f"| **one SCOPE trial** (N_clp {c['n_clp']}, N_opp {c['n_opp']}, N_cs {c['n_cs']}, "
-        f"N_os {c['n_os']}) | **{b['scope_trial_s']:.2f} s** |"
+        f"N_os {c['n_os']}) | **{1e3 * b['scope_trial_s']:.0f} ms** (median of {len(ts)}; "
+        f"range {1e3 * min(ts):.0f}-{1e3 * max(ts):.0f} ms) |"
     )
+    if "scope_trial_eager_s" in b:
+        te = b.get("scope_trial_eager_times_s") or [b["scope_trial_eager_s"]]
+        L.append(
+            f"| one SCOPE trial, eager path (`SCOPE_TORCH_FAST=0`) | "
+            f"{1e3 * b['scope_trial_eager_s']:.0f} ms (range {1e3 * min(te):.0f}-"
+            f"{1e3 * max(te):.0f} ms): the fast path is {b['fast_speedup']:.1f}x faster, same "
+            f"particles: {b['fast_same_particles']} |"
+        )
+    fi = b.get("fast") or {}
+    if fi:
+        L.append(
+            f"| fast path: first call of the process (kernel build or cached load) | "
+            f"{fi.get('first_call_s', float('nan')):.2f} s; kernels on "
+            f"{fi.get('kernel_threads')} thread(s), eager ops on {b.get('eager_threads')} |"
+        )
+    if "scope_first_call_s" in b:
+        L.append(
+            f"| first SCOPE call of the process (tables, SDF grids) | "
+            f"{b['scope_first_call_s']:.2f} s |"
+        )
     L.append(
         f"| {b['batched_trials']} trials batched (`run_batch`) | {b['batched_s']:.1f} s = "
         f"{b['batched_trials_per_s']:.2f} trials/s |"
@@ -203,7 +225,34 @@ def _bench_md(b: dict[str, Any], fig: str | None) -> str:
             f"{ch['s']:.1f} s = {ch['trials_per_s']:.2f} trials/s |"
         )
     if "scope_trial_float32_s" in b:
-        L.append(f"| one SCOPE trial in float32 | {b['scope_trial_float32_s']:.2f} s |")
+        L.append(f"| one SCOPE trial in float32 | {1e3 * b['scope_trial_float32_s']:.0f} ms |")
+    sw = b.get("kernel_thread_sweep")
+    if sw:
+        for n, t, q in zip(sw["threads"], sw["trial_s"], sw["batch_trials_per_s"], strict=True):
+            L.append(
+                f"| kernel threads {n}{' (default)' if n == sw['default'] else ''} | one trial "
+                f"{1e3 * t:.0f} ms, {sw['batch']} trials batched {q:.1f} trials/s |"
+            )
+    tc = b.get("touches")
+    if tc:
+        L.append(
+            "| several touches on one rig: update k | "
+            + ", ".join(
+                f"k={k + 1}: {1e3 * u:.0f} ms ({q:.2f} x k trials)"
+                for k, (u, q) in enumerate(
+                    zip(tc["update_s"], tc["update_over_k_trials"], strict=True)
+                )
+            )
+            + " |"
+        )
+        L.append(
+            f"| next-touch selection over {tc['candidates']} candidates | "
+            + ", ".join(
+                f"{1e3 * x:.0f} ms ({q:.2f} x a trial)"
+                for x, q in zip(tc["select_s"], tc["select_over_trial"], strict=True)
+            )
+            + " |"
+        )
     ref = b.get("reference")
     if ref:
         a = ref["agreement"]
@@ -295,11 +344,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--docs", default=str(REPO / "docs"))
     ap.add_argument("--json-dir", default=str(REPO / "out" / "reproduce"))
     ap.add_argument(
+        "--speed-from",
+        default=None,
+        help="replace only the Speed section of results.md, from this `scope-torch bench "
+        "--json` file (no runs)",
+    )
+    ap.add_argument(
         "--render-only",
         action="store_true",
         help="re-render results.md and the table/scaling figures from --json-dir (no runs)",
     )
     args = ap.parse_args(argv)
+    if args.speed_from:
+        return replace_speed_section(Path(args.speed_from), Path(args.docs))
     if args.render_only:
         return render(Path(args.json_dir), Path(args.docs))
 
@@ -378,6 +435,26 @@ def main(argv: list[str] | None = None) -> int:
         _markdown(meta, docs, cpf, abl, sweep_rows, bench_res, pen, abl_nom)
     )
     _log(f"wrote {docs / 'results.md'} in {timing['total']:.0f} s")
+    return 0
+
+
+def replace_speed_section(bench_json: Path, docs: Path) -> int:
+    """Re-render the Speed section of results.md (up to the next "## " heading) from one bench
+    JSON; the scaling figure is redrawn when the run has the sweeps."""
+    from scope_torch import viz
+
+    bench = json.loads(bench_json.read_text())
+    if bench.get("scaling"):
+        bench["scaling_figure"] = str(
+            viz.plot_scaling(bench["scaling"], docs / FIG / "bench_scaling.png")
+        )
+    md = (docs / "results.md").read_text()
+    head = "## Speed:"
+    a = md.index(head)
+    b = md.index("\n## ", a + len(head))
+    md = md[:a] + "\n".join(speed_section(bench, docs)).rstrip("\n") + "\n" + md[b:]
+    (docs / "results.md").write_text(md)
+    _log(f"replaced the Speed section of {docs / 'results.md'} from {bench_json}")
     return 0
 
 
@@ -463,6 +540,92 @@ def _saturation_text(sweep: list[dict[str, Any]]) -> str:
 
 def _rel(p: str | Path, docs: Path) -> str:
     return os.path.relpath(Path(p), docs).replace(os.sep, "/")
+
+
+def speed_section(bench: dict[str, Any], docs: Path) -> list[str]:
+    """The "## Speed" section of results.md from one ``scope-torch bench`` result."""
+    L = ["## Speed: scope_torch against the authors' per-particle cvxpy solves", ""]
+    L.append(
+        "`scope-torch bench` times, in one run, one SCOPE trial at the paper's parameters "
+        "and the authors' way of solving the same trial's QPs: one cvxpy problem per "
+        "contact particle, `min_{a>=0} 1/2 (w - B a)^T S^-1 (w - B a)`, rebuilt and solved "
+        "with cvxpy's default solver inside a Python loop. A sample of the trial's own QPs "
+        "(from a CPFGrasp run over the trial's pose hypotheses) is timed and **scaled by "
+        "the trial's count of solves** N_os x N_opp x N_cs x 2 objects x N_clp; their "
+        "per-point penetration loop is not counted, so the reference is a lower bound on "
+        "their trial time. The cvxpy optima are checked against ours on the same problems."
+    )
+    L.append("")
+    fi = bench.get("fast") or {}
+    if fi:
+        L.append(
+            "**The fast path** (`scope_torch.fast`): eager PyTorch spent most of a trial on "
+            "per-op overhead (a CPFGrasp step was ~25 small ops, a trial 300 steps). Fused C++ "
+            "kernels, built once per machine with `torch.utils.cpp_extension` and cached, now "
+            "run every filter step of every (pose hypothesis, object) row in one call -- "
+            "resampling, the motion model and its snap to the surface samples, and the "
+            "friction-cone QP of each particle, memoised per (row, sample) so that a sample "
+            "visited again is not solved again (this replaces the whole-region cost table, "
+            "which scored every sample) -- plus the clustered penetration count and the "
+            "stroke gap search. The eager path stays, and gives the same decisions: the same "
+            "particles on fixed seeds (`tests/test_fast.py`, `scripts/identity_check.py`: 473 "
+            "outputs, 0 differ at 1e-9), because the kernels compute the same closed-form "
+            "candidates in the same precision, compiled without fused multiply-adds. Thread "
+            "rule: the kernels use every core (their rows are independent), the small eager ops "
+            "around them one thread (`ScopeConfig.num_threads`); the sweep below is the "
+            "measurement behind it."
+        )
+        L.append("")
+    fig = _rel(bench["scaling_figure"], docs) if "scaling_figure" in bench else None
+    L.append(_bench_md(bench, fig))
+    L.append("")
+    c = bench["config"]
+    sc = bench.get("scaling") or {}
+    so, sl = sc.get("n_opp"), sc.get("n_clp")
+    if so and sl:
+        L.append(
+            "Reading the scaling: CPFGrasp's cost grows with N_opp and N_clp (fitted "
+            f"exponents {so['exponent']['cpf_s']:.2f} in N_opp, {sl['exponent']['cpf_s']:.2f} "
+            "in N_clp; its arithmetic is linear in both); the pair losses cost N_opp^2 x "
+            "N_clp^2 for L_C, L_F (every particle of every pose pair, one cdist) plus the "
+            "penetration count over N_opp^2 placements (exponents "
+            f"{so['exponent']['pair_s']:.2f} in N_opp, {sl['exponent']['pair_s']:.2f} in N_clp)."
+        )
+        L.append("")
+    goals = []
+    if bench.get("speedup") is not None:
+        best = bench.get("speedup_best", bench["speedup"])
+        goals.append(
+            f"speed-up over the per-particle cvxpy loop >= 10,000x: "
+            f"{'met' if bench['speedup'] >= 1e4 else '**not met**'} for one trial "
+            f"({bench['speedup']:.0f}x; best {best:.0f}x)"
+        )
+    goals.append(
+        f"one trial <= 80 ms: {'met' if bench['scope_trial_s'] <= 0.08 else '**not met**'} "
+        f"({1e3 * bench['scope_trial_s']:.0f} ms)"
+    )
+    goals.append(
+        f">= 25 trials/s batched: "
+        f"{'met' if bench['batched_trials_per_s'] >= 25 else '**not met**'} "
+        f"({bench['batched_trials_per_s']:.1f}/s)"
+    )
+    fr = (bench.get("nnls_per_s") or {}).get("fast.cone_fit", {}).get("float32")
+    if fr is not None:
+        goals.append(
+            f"cone NNLS >= 10M problems/s float32: {'met' if fr >= 1e7 else '**not met**'} "
+            f"({fr / 1e6:.1f}M/s, the fused kernel on {fi.get('kernel_threads')} thread(s); the "
+            "eager, certified, differentiable `cone_nnls_from_frame` "
+            f"{bench['nnls_per_s']['cone_nnls_from_frame']['float32'] / 1e6:.1f}M/s)"
+        )
+    L.append(
+        "Goals in this run: "
+        + "; ".join(goals)
+        + f". Configuration: N_clp {c['n_clp']}, N_opp {c['n_opp']}, N_cs {c['n_cs']}, "
+        f"N_os {c['n_os']}. Both sides of every ratio vary on this shared machine (see the "
+        "note at the top of this page)."
+    )
+    L.append("")
+    return L
 
 
 def _markdown(
@@ -685,77 +848,7 @@ def _markdown(
             L.append("")
     # bench
     if bench is not None:
-        L.append("## Speed: scope_torch against the authors' per-particle cvxpy solves")
-        L.append("")
-        L.append(
-            "`scope-torch bench` times, in one run, one SCOPE trial at the paper's parameters "
-            "and the authors' way of solving the same trial's QPs: one cvxpy problem per "
-            "contact particle, `min_{a>=0} 1/2 (w - B a)^T S^-1 (w - B a)`, rebuilt and solved "
-            "with cvxpy's default solver inside a Python loop. A sample of the trial's own QPs "
-            "(from a CPFGrasp run over the trial's pose hypotheses) is timed and **scaled by "
-            "the trial's count of solves** N_os x N_opp x N_cs x 2 objects x N_clp; their "
-            "per-point penetration loop is not counted, so the reference is a lower bound on "
-            "their trial time. The cvxpy optima are checked against ours on the same problems."
-        )
-        L.append("")
-        fig = _rel(bench["scaling_figure"], docs) if "scaling_figure" in bench else None
-        L.append(_bench_md(bench, fig))
-        L.append("")
-        c = bench["config"]
-        sc = bench.get("scaling") or {}
-        so, sl = sc.get("n_opp"), sc.get("n_clp")
-        txt = (
-            "Reading the scaling: per pose iteration, CPFGrasp scores every contact-region "
-            "sample of both objects once per pose hypothesis (a cost table: N_opp x (region "
-            "samples) QPs in one closed-form batch), then runs its N_cs filter steps for both "
-            "objects in lock-step on table look-ups, and re-solves the final particles' QPs "
-            f"exactly. Per trial that is {c['n_os']} table builds and "
-            f"{c['n_os'] * c['n_cs']} short steps of a few tensor ops each, so at the paper's "
-            "sizes its cost is mostly the per-op overhead of eager PyTorch and grows slower than "
-            "its arithmetic"
-        )
-        if so and sl:
-            txt += (
-                f" (fitted exponents {so['exponent']['cpf_s']:.2f} in N_opp, "
-                f"{sl['exponent']['cpf_s']:.2f} in N_clp, against 1 for the table in N_opp "
-                "and for the steps in N_clp)"
-            )
-        txt += (
-            ". The pair losses cost N_opp^2 x N_clp^2 (L_C, L_F: every particle of every pose "
-            "pair, one cdist) plus the penetration count, which looks up only the poker points "
-            "near the tool's bounding box"
-        )
-        if so and sl:
-            up = sl.get("exponent_upper") or sl["exponent"]
-            txt += (
-                f": in N_opp they approach the expected square (exponent "
-                f"{so['exponent']['pair_s']:.2f} over the sweep, "
-                f"{(so.get('exponent_upper') or so['exponent'])['pair_s']:.2f} over its upper "
-                f"half){_takeover(so)}; in N_clp exponent {sl['exponent']['pair_s']:.2f} over "
-                f"the sweep, {up['pair_s']:.2f} over its upper half"
-            )
-        txt += (
-            ". On a shared 2-core machine, torch's 2-thread parallelism on these small tensors "
-            "can be 10-50x slower under load than 1 thread, hence the explicit thread count."
-        )
-        L.append(txt)
-        L.append("")
-        if bench.get("speedup_batched") is not None:
-            goal = 3000
-            one = bench["speedup"]
-            best = bench.get("speedup_best", max(one, bench["speedup_batched"]))
-            what = (
-                "met, for one trial and for batched trials"
-                if one >= goal
-                else ("met for batched trials" if best >= goal else "**not met**")
-            )
-            L.append(
-                f"Goal: speed-up >= {goal}x: {what} in this run (one trial {one:.0f}x, "
-                f"{bench['scope_trial_s']:.3f} s against {bench['reference_trial_s']:.0f} s; "
-                f"batched up to {best:.0f}x). Both sides of the ratio vary on this shared "
-                "machine (see the note at the top of this page)."
-            )
-            L.append("")
+        L += speed_section(bench, docs)
     # GPU
     L.append("## GPU")
     L.append("")

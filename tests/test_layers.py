@@ -12,6 +12,7 @@ ROOT = Path(scope_torch.__file__).resolve().parent
 
 #: the bottom layers: they import nothing from the estimators, experiments or cli
 BOTTOM = (
+    "fast",
     "geometry",
     "nnls",
     "resample",

@@ -237,7 +237,10 @@ def _bench_nnls(event: Any, cfg: Any, n: int, repeats: int, device: torch.device
             device,
         )
         small[name] = t
-    return rates, small, {"cone_nnls_from_frame": n, "nnls": n_gen, "small": n_small}
+    sizes = {"cone_nnls_from_frame": n, "nnls": n_gen, "small": n_small}
+    if "fast.cone_fit" in rates:
+        sizes["fast.cone_fit"] = n
+    return rates, small, sizes
 
 
 def reference_problems(
