@@ -359,6 +359,7 @@ class PointClusters:
             (b[0] - pad).contiguous(),
             (b[1] + pad).contiguous(),
             float(threshold),
+            float(getattr(obj, "sdf_lipschitz", 0.0)),
         )
         return out.reshape(batch)
 

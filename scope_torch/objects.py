@@ -39,6 +39,7 @@ import uuid
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -584,12 +585,18 @@ class ObjectModel:
             grad = grad.reshape(*batch, 3).to(out_dtype)
         return d, grad
 
-    def min_sdf(self, T: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def min_sdf(
+        self, T: torch.Tensor, points: torch.Tensor, clusters: Any = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(values (...), index (...))``: for every placement ``T (..., 4, 4)`` (points into
         this object's frame) the smallest SDF value over ``points (M, 3)`` and the index of a
-        point that attains it -- ``self.sdf(transform_points(T, points))[0].min(-1)`` without
-        forming the ``(..., M)`` values: one fused kernel call on the CPU where
-        :mod:`scope_torch.fast` is available (no autograd), the eager formula otherwise."""
+        point that attains it (the lowest index on ties) --
+        ``self.sdf(transform_points(T, points))[0].min(-1)`` without forming the ``(..., M)``
+        values: one fused kernel call on the CPU where :mod:`scope_torch.fast` is available (no
+        autograd), the eager formula otherwise. ``clusters`` (a
+        :class:`~scope_torch.losses.PointClusters` of ``points``) lets the kernel skip the
+        clusters whose Lipschitz lower bound (:attr:`sdf_lipschitz`) cannot beat the best value
+        found: the same minimum, far fewer lookups."""
         if T.dim() < 2 or tuple(T.shape[-2:]) != (4, 4):
             raise ValueError(f"T must have shape (..., 4, 4), got {tuple(T.shape)}")
         if points.dim() != 2 or points.shape[-1] != 3:
@@ -608,22 +615,50 @@ class ObjectModel:
                 raise ValueError("min_sdf() got NaN or infinite placements")
             lo, hi, _, top, _ = self._consts(T.dtype)
             batch = T.shape[:-2]
+            dt = T.dtype
+            if clusters is None:
+                cl = (torch.zeros(0, 3, dtype=dt), torch.zeros(0, dtype=dt))
+                cl += (torch.zeros(0, 1, dtype=torch.long), torch.zeros(0, dtype=torch.long))
+            else:
+                cl = (
+                    clusters.centres.to(dt).contiguous(),
+                    clusters.radii.to(dt).contiguous(),
+                    clusters.members.contiguous(),
+                    clusters.mask.sum(1).contiguous(),
+                )
             v, i = fast.call(
                 "min_sdf",
                 T.reshape(-1, 4, 4).contiguous(),
-                points.to(T.dtype).contiguous(),
+                points.to(dt).contiguous(),
                 self._grid_flat,
                 lo.contiguous(),
                 hi.contiguous(),
                 top.contiguous(),
                 list(self._strides),
                 1.0 / self.resolution,
+                *cl,
+                self.sdf_lipschitz,
             )
             return v.reshape(batch), i.reshape(batch)
         pts = points.to(T.dtype)
         placed = pts @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
         d, _ = self.sdf(placed, compute_grad=False)
         return d.min(-1)
+
+    @property
+    def sdf_lipschitz(self) -> float:
+        """A Lipschitz constant of the interpolated SDF inside the grid box: with ``L_k`` the
+        largest node difference along axis ``k`` over the grid step, the trilinear interpolant's
+        gradient is bounded by ``sqrt(L_x^2 + L_y^2 + L_z^2)`` in every cell (each partial
+        derivative is a blend of that axis' node differences). ~``sqrt(3)`` for an exact
+        distance grid; the query kernels use it to skip point clusters exactly."""
+        hit = self._consts_cache.get("lipschitz")
+        if hit is None:
+            g = self._grid.to(torch.float64)
+            parts = [g.diff(dim=k).abs().max() for k in range(3)]
+            hit = float(torch.stack(parts).square().sum().sqrt()) / self.resolution
+            self._consts_cache["lipschitz"] = hit
+        return hit
 
     def _consts(self, dt):
         c = self._consts_cache.get(dt)

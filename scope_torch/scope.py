@@ -651,6 +651,26 @@ class Scope:
             pts, w = pts[idx], torch.full((n,), float(w.sum()) / n, dtype=dtype)
         return pts, w
 
+    def _penetration_clusters(self, obj: Any, dtype: torch.dtype) -> PointClusters:
+        """The poker's N_PP point set, clustered: built once per (object, point-set settings,
+        dtype) and kept in the object model's ``derived_tables`` (the clustering is ~10 ms,
+        a sixth of a trial); an object without that store gets it built per run."""
+        c = self.config
+        key = (
+            "penetration_clusters",
+            c.penetration_set,
+            c.penetration_spacing,
+            c.penetration_points,
+            dtype,
+        )
+        tables = getattr(obj, "derived_tables", None)
+        if isinstance(tables, dict) and key in tables:
+            return tables[key]
+        out = point_clusters(*self._penetration_set(obj, dtype))
+        if isinstance(tables, dict):
+            tables[key] = out
+        return out
+
     def _pair_losses(
         self,
         event: ContactEvent,
@@ -704,7 +724,7 @@ class Scope:
         pen_pts = self._penetration_points(event.poker.object, dtype)  # refinement's
         pen_set = None  # the poker's N_PP point set, clustered once per run
         if any(PAIR_LOSSES[x].needs_points for x in c.losses) or (multi and any_miss):
-            pen_set = point_clusters(*self._penetration_set(event.poker.object, dtype))
+            pen_set = self._penetration_clusters(event.poker.object, dtype)
         if multi and init is not None and c.rejuvenate > 0 and bool((hit_w > 0).any()):
             xzt = self._rejuvenate(ev, event, xzt, hit_w, nominal, gen)
         history: list[dict[str, torch.Tensor]] = []

@@ -531,3 +531,59 @@ def test_inside_out_mesh_is_inverted_with_a_warning(tmp_path, cache):
     assert o.sdf(torch.zeros(1, 3))[0].item() < 0
     d_out = o.sdf(o.surface_points + 0.002 * o.surface_normals)[0]
     assert (d_out > 0).all()
+
+
+def test_sdf_lipschitz_bounds_the_interpolant(objs):
+    """The constant the kernels prune with really bounds |d(p) - d(q)| / |p - q| inside the
+    grid box (random close pairs across many cells), and is ~sqrt(3) for a distance grid."""
+    g = torch.Generator().manual_seed(3)
+    for o in objs.values():
+        L = o.sdf_lipschitz
+        assert math.sqrt(3.0) * 0.99 < L < 2.0  # node differences of a distance function
+        lo = torch.as_tensor(o.grid_range[:, 0])
+        hi = torch.as_tensor(o.grid_range[:, 1])
+        p = lo + (hi - lo) * torch.rand(20000, 3, generator=g, dtype=torch.float64)
+        q = p + 0.5 * o.resolution * torch.randn(20000, 3, generator=g, dtype=torch.float64)
+        q = torch.minimum(torch.maximum(q, lo), hi)
+        dp, _ = o.sdf(p, compute_grad=False)
+        dq, _ = o.sdf(q, compute_grad=False)
+        ratio = (dp - dq).abs() / (p - q).norm(dim=-1).clamp_min(1e-12)
+        assert float(ratio.max()) <= L * (1 + 1e-9)
+        assert float(ratio.max()) > 0.5  # the test sees real slopes, not flat regions
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_min_sdf_fast_and_clustered_equal_eager(objs, dtype):
+    """ObjectModel.min_sdf: the fused kernel (with and without cluster pruning) against the
+    eager ``sdf(...).min(-1)`` on placements near and far from the object: the same minimum
+    (float64 within 1e-12 m: the same interpolation formula, the transform's products in
+    another order; float32 within 1e-6 m) at the same point index."""
+    from scope_torch import fast
+    from scope_torch import geometry as geo
+    from scope_torch.losses import PointClusters
+
+    if not fast.available():
+        pytest.skip("scope_torch.fast kernels unavailable (no compiler)")
+    tool, poker = objs["wrench"], objs["poker"]
+    pts = poker.surface_points.to(dtype)
+    g = torch.Generator().manual_seed(5)
+    xzt = (torch.rand(300, 3, generator=g, dtype=torch.float64) - 0.5) * torch.tensor(
+        [0.3, 0.3, 6.0], dtype=torch.float64
+    )
+    T = (geo.se2_to_matrix(xzt)).to(dtype)
+    clusters = PointClusters(pts)
+    with fast.use_fast(False):
+        v0, i0 = tool.min_sdf(T, pts)
+    with fast.use_fast(True):
+        v1, i1 = tool.min_sdf(T, pts)
+        v2, i2 = tool.min_sdf(T, pts, clusters)
+    tol = 1e-12 if dtype == torch.float64 else 1e-6
+    assert bool((v0 < 0).any()) and bool((v0 > 0.01).any())  # inside and far placements
+    for v, i in ((v1, i1), (v2, i2)):
+        assert torch.allclose(v, v0, atol=tol, rtol=0)
+        if dtype == torch.float64:
+            assert torch.equal(i, i0)
+    with pytest.raises(ValueError, match="T must have shape"):
+        tool.min_sdf(T[:, :3], pts)
+    with pytest.raises(ValueError, match="points must have shape"):
+        tool.min_sdf(T, pts[None])

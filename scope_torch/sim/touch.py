@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import torch
 
 from .. import geometry as geo
+from ..losses import PointClusters
 from ._common import axis_angle
 
 __all__ = ["StrokeContact", "stroke_contact", "interpolate_path", "push_direction"]
@@ -107,14 +108,18 @@ class _Gap:
         dt = T_to_w.dtype
         self.pp = (poker.surface_points if poker_points is None else poker_points).to(dt)
         self.tp = (tool.surface_points if tool_points is None else tool_points).to(dt)
+        # 1 cm clusters of each point set: the fused gap search skips the far ones exactly
+        self.pp_clusters = PointClusters(self.pp.detach().cpu())
+        self.tp_clusters = PointClusters(self.tp.detach().cpu()) if both_ways else None
 
     def __call__(self, T_w_pe: torch.Tensor, detail: bool = False):
         """``T_w_pe (..., M, 4, 4)`` -> gap ``(..., M)`` (and the contact details)."""
         T_to_po = self.T_to_w[..., None, :, :] @ T_w_pe @ self.T_pe_po[..., None, :, :]
         if not detail:  # the search: only the smallest gap per pose (a fused query on the CPU)
-            gap, _ = self.tool.min_sdf(T_to_po, self.pp)
+            gap, _ = self.tool.min_sdf(T_to_po, self.pp, self.pp_clusters)
             if self.both:
-                gap = torch.minimum(gap, self.poker.min_sdf(geo.invert(T_to_po), self.tp)[0])
+                rev, _ = self.poker.min_sdf(geo.invert(T_to_po), self.tp, self.tp_clusters)
+                gap = torch.minimum(gap, rev)
             return gap
         pf = geo.transform_points(T_to_po, self.pp)  # (..., M, Np, 3) tool frame
         df, gf = self.tool.sdf(pf, compute_grad=detail)

@@ -429,7 +429,7 @@ torch::Tensor area_below(torch::Tensor T_rel, torch::Tensor pts, torch::Tensor w
                          torch::Tensor counts, torch::Tensor place_mask, torch::Tensor grid,
                          torch::Tensor glo, torch::Tensor ghi, torch::Tensor gtop,
                          std::vector<int64_t> strides, double inv_h, torch::Tensor blo,
-                         torch::Tensor bhi, double threshold) {
+                         torch::Tensor bhi, double threshold, double lip) {
   const int64_t S = T_rel.size(0), C = centres.size(0), P = members.size(1);
   torch::Tensor out = torch::zeros({S}, T_rel.options());
   AT_DISPATCH_FLOATING_TYPES(T_rel.scalar_type(), "area_below", [&] {
@@ -470,6 +470,19 @@ torch::Tensor area_below(torch::Tensor T_rel, torch::Tensor pts, torch::Tensor w
             gap2 += gp * gp;
           }
           if (!(gap2 <= rad[c] * rad[c])) continue;
+          if (lip > 0) {
+            // exact pruning: the interpolated SDF is L-Lipschitz (L from the grid's node
+            // differences; + 1 where the sphere may leave the grid box, for the distance
+            // term), so no point of the cluster can be below thr if sdf(centre) - L r is not
+            T y[3];
+            T room = std::numeric_limits<T>::infinity();
+            for (int a = 0; a < 3; ++a) {
+              y[a] = (x[0] * M[4 * a] + x[1] * M[4 * a + 1] + x[2] * M[4 * a + 2]) + M[4 * a + 3];
+              room = std::min(room, std::min(y[a] - g.lo[a], g.hi[a] - y[a]));
+            }
+            const T L = room >= rad[c] ? T(lip) : T(lip) + T(1);
+            if (g(y) - L * rad[c] > thr + T(1e-12)) continue;
+          }
           for (int64_t m = 0; m < cnt[c]; ++m) {
             const int64_t i = mem[c * P + m];
             const T* xp = X + 3 * i;
@@ -490,11 +503,18 @@ torch::Tensor area_below(torch::Tensor T_rel, torch::Tensor pts, torch::Tensor w
 }
 
 // For every placement T (S, 4, 4): the smallest SDF value over the points (M, 3) it places in
-// the object's frame, and the index of the point (ObjectModel.min_sdf).
+// the object's frame, and the index of the point (ObjectModel.min_sdf). With clusters of the
+// points (centres, radii, members, counts; C > 0), the clusters are visited in the order of
+// their lower bound sdf(centre) - L r (L: the interpolant's Lipschitz constant, + 1 where the
+// sphere may leave the grid box) and the search stops at the first bound above the best value
+// found: the same minimum, exactly.
 std::vector<torch::Tensor> min_sdf(torch::Tensor T_rel, torch::Tensor pts, torch::Tensor grid,
                                    torch::Tensor glo, torch::Tensor ghi, torch::Tensor gtop,
-                                   std::vector<int64_t> strides, double inv_h) {
-  const int64_t S = T_rel.size(0), M = pts.size(0);
+                                   std::vector<int64_t> strides, double inv_h,
+                                   torch::Tensor centres, torch::Tensor radii,
+                                   torch::Tensor members, torch::Tensor counts, double lip) {
+  const int64_t S = T_rel.size(0), M = pts.size(0), C = centres.size(0);
+  const int64_t P = C > 0 ? members.size(1) : 0;
   torch::Tensor val = torch::empty({S}, T_rel.options());
   torch::Tensor arg = torch::empty({S}, T_rel.options().dtype(torch::kLong));
   AT_DISPATCH_FLOATING_TYPES(T_rel.scalar_type(), "min_sdf", [&] {
@@ -510,22 +530,48 @@ std::vector<torch::Tensor> min_sdf(torch::Tensor T_rel, torch::Tensor pts, torch
     g.inv_h = T(inv_h);
     const T* Tr = T_rel.data_ptr<T>();
     const T* X = pts.data_ptr<T>();
+    const T* cen = C > 0 ? centres.data_ptr<T>() : nullptr;
+    const T* rad = C > 0 ? radii.data_ptr<T>() : nullptr;
+    const int64_t* mem = C > 0 ? members.data_ptr<int64_t>() : nullptr;
+    const int64_t* cnt = C > 0 ? counts.data_ptr<int64_t>() : nullptr;
     T* vo = val.data_ptr<T>();
     int64_t* ao = arg.data_ptr<int64_t>();
     at::parallel_for(0, S, 4, [&](int64_t s0, int64_t s1) {
+      std::vector<std::pair<T, int64_t>> order(C);
       for (int64_t s = s0; s < s1; ++s) {
         const T* Mt = Tr + 16 * s;
         T best = std::numeric_limits<T>::infinity();
         int64_t bi = 0;
-        for (int64_t i = 0; i < M; ++i) {
+        auto visit = [&](int64_t i) {
           const T* xp = X + 3 * i;
           T q[3];
           for (int a = 0; a < 3; ++a)
             q[a] = (xp[0] * Mt[4 * a] + xp[1] * Mt[4 * a + 1] + xp[2] * Mt[4 * a + 2]) + Mt[4 * a + 3];
           const T d = g(q);
-          if (d < best) {
+          if (d < best || (d == best && i < bi)) {
             best = d;
             bi = i;
+          }
+        };
+        if (C == 0) {
+          for (int64_t i = 0; i < M; ++i) visit(i);
+        } else {
+          for (int64_t c = 0; c < C; ++c) {
+            const T* x = cen + 3 * c;
+            T y[3];
+            T room = std::numeric_limits<T>::infinity();
+            for (int a = 0; a < 3; ++a) {
+              y[a] = (x[0] * Mt[4 * a] + x[1] * Mt[4 * a + 1] + x[2] * Mt[4 * a + 2]) + Mt[4 * a + 3];
+              room = std::min(room, std::min(y[a] - g.lo[a], g.hi[a] - y[a]));
+            }
+            const T L = room >= rad[c] ? T(lip) : T(lip) + T(1);
+            order[c] = {g(y) - L * rad[c] - T(1e-12), c};
+          }
+          std::sort(order.begin(), order.end());
+          for (int64_t k = 0; k < C; ++k) {
+            if (order[k].first > best) break;
+            const int64_t c = order[k].second;
+            for (int64_t m = 0; m < cnt[c]; ++m) visit(mem[c * P + m]);
           }
         }
         vo[s] = best;
