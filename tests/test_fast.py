@@ -302,6 +302,12 @@ def test_cone_fit_bad_input():
         fast.cone_fit(R, p, cone.edges, w, W)  # plain edges are not accepted here
     with pytest.raises(TypeError, match="w must be a torch.Tensor"):
         fast.cone_fit(R, p, cone, w.tolist(), W)
+    w_nan = w.clone()
+    w_nan[0, 2] = float("nan")
+    with pytest.raises(ValueError, match="w contains NaN"):
+        fast.cone_fit(R, p, cone, w_nan, W)
+    with pytest.raises(ValueError, match="weight must be positive"):
+        fast.cone_fit(R, p, cone, w, -W)
 
 
 @needs_kernels

@@ -16,7 +16,11 @@ a friction-cone fit kernel for the many small problems of the loop (no autograd)
   ``build_info()`` reports how long the load took and why it failed, if it did.
 
 The kernels run on CPU tensors of float32 or float64 with a diagonal wrench weight; other
-inputs (CUDA, a full Sigma_m, gradients needed) go through the eager path.
+inputs (CUDA, a full Sigma_m, gradients needed) go through the eager path. In float64 the
+kernels make the eager path's decisions (the same particles kept: tested on fixed seeds); in
+float32 a resampling pick that falls within float32 rounding of a cdf step can go the other
+way (measured: 3 of 3000 filter rows), as it can between two float32 eager runs whose sums are
+ordered differently.
 """
 
 from __future__ import annotations
@@ -97,7 +101,8 @@ def kernels() -> Any:
                 warnings.simplefilter("ignore")
                 _state["module"] = _build()
         except Exception as exc:  # noqa: BLE001 -- any build failure means "use eager"
-            _state["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1:]}"
+            lines = str(exc).strip().splitlines()
+            _state["error"] = f"{type(exc).__name__}: {lines[-1] if lines else '(no message)'}"
             warnings.warn(
                 "scope_torch.fast: the C++ kernels could not be built, using the eager path "
                 f"({_state['error']}); see scope_torch.fast.build_info()",
@@ -232,6 +237,11 @@ def cone_fit(R: Any, p: Any, cone: Any, w: Any, weight: Any) -> tuple[Any, Any]:
             raise ValueError(
                 f"{k} must have shape (..., {', '.join(map(str, tail))}), got {tuple(ts[k].shape)}"
             )
+    for k, t in ts.items():
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{k} contains NaN or inf")
+    if not bool((weight > 0).all()):
+        raise ValueError("weight must be positive (the diagonal of Sigma_m^-1)")
     try:
         batch = torch.broadcast_shapes(R.shape[:-2], p.shape[:-1], w.shape[:-1], weight.shape[:-1])
     except RuntimeError as exc:
