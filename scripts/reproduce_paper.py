@@ -205,7 +205,8 @@ def _bench_md(b: dict[str, Any], fig: str | None) -> str:
     fi = b.get("fast") or {}
     if fi:
         L.append(
-            f"| fast path: first call of the process (kernel build or cached load) | "
+            f"| fast path: first call of the process "
+            f"({'a load of the cached build' if fi.get('cached') else 'a compile'}) | "
             f"{fi.get('first_call_s', float('nan')):.2f} s; kernels on "
             f"{fi.get('kernel_threads')} thread(s), eager ops on {b.get('eager_threads')} |"
         )

@@ -771,8 +771,9 @@ def format_bench(r: dict[str, Any]) -> str:
         f"{r['cpu_model']}, device {r['device']}" + (" (quick)" if r["quick"] else ""),
         (
             f"fast path: kernels on {fi.get('kernel_threads')} thread(s), eager ops on "
-            f"{r.get('eager_threads')}; first call (build or cached load) "
-            f"{fi.get('first_call_s', float('nan')):.2f} s"
+            f"{r.get('eager_threads')}; first call "
+            + ("(a load of the cached build) " if fi.get("cached") else "(a compile) ")
+            + f"{fi.get('first_call_s', float('nan')):.2f} s"
             if fi.get("available")
             else f"fast path unavailable (eager path): {fi.get('error')}"
         ),

@@ -47,7 +47,13 @@ __all__ = [
 ]
 
 _SRC = Path(__file__).with_name("csrc") / "cpf_kernels.cpp"
-_state: dict[str, Any] = {"module": None, "tried": False, "error": None, "load_s": None}
+_state: dict[str, Any] = {
+    "module": None,
+    "tried": False,
+    "error": None,
+    "load_s": None,
+    "cached": None,
+}
 _override: list[bool | None] = [None]
 _threads: list[int | None] = [None]
 
@@ -81,6 +87,7 @@ def _build() -> Any:
     name = f"scope_torch_fast_{key[:12]}"
     build = cache_dir() / "ext" / name
     build.mkdir(parents=True, exist_ok=True)
+    _state["cached"] = (build / f"{name}.so").exists()
     return cpp_extension.load(
         name=name,
         sources=[str(_SRC)],
@@ -196,12 +203,16 @@ def call(name: str, *args: Any) -> Any:
 
 
 def build_info() -> dict[str, Any]:
-    """``{"available", "enabled", "load_s", "error", "source"}`` (builds on first call)."""
+    """``{"available", "enabled", "load_s", "cached", "error", "source", "build_dir"}``
+    (builds on first call): ``load_s`` is the first call's cost, a compile when ``cached`` is
+    False, a load of the cached build when True."""
     ok = available()
     return {
         "available": ok,
         "enabled": enabled(),
         "load_s": _state["load_s"],
+        "cached": _state["cached"],
+        "build_dir": str(cache_dir() / "ext"),
         "error": _state["error"],
         "source": str(_SRC),
     }
