@@ -28,7 +28,15 @@ def test_tiny_run_keys_and_format():
     for k in ("scope_trial_s", "speedup", "speedup_batched", "batched_trials_per_s", "threads"):
         assert k in r, k
     assert r["threads"] == 1 and r["speedup"] is None and r["batched_trials_per_s"] > 0
-    assert set(r["nnls_per_s"]) == {"cone_nnls_from_frame", "nnls"}
+    from scope_torch import fast
+
+    fast_keys = {"fast.cone_fit"} if fast.enabled() else set()
+    assert set(r["nnls_per_s"]) == {"cone_nnls_from_frame", "nnls"} | fast_keys
+    assert r["fast"]["available"] == fast.available() and r["fast"]["kernel_threads"] == 1
+    assert fast._threads[0] is None  # --threads set the kernel count for the run only
+    if fast.enabled():
+        assert r["fast_same_particles"] is True  # the eager trial kept the same particles
+        assert r["kernel_thread_sweep"]["threads"][0] == 1
     assert r["seed"] == 0 and r["options"]["reference"] is False and r["options"]["trials"] == 2
     assert "one SCOPE trial" in bench.format(r)
 

@@ -496,10 +496,35 @@ def run_bench(
     override the paper's parameters for every SCOPE timing (the reference count follows).
     """
 
-    dev = resolve_device(device)
-    n_threads = set_threads(threads)
+    saved_kernel_threads = fast._threads[0]
     if threads is not None:
         fast.set_kernel_threads(int(threads))
+    try:
+        return _run_bench(**{k: v for k, v in locals().items() if k != "saved_kernel_threads"})
+    finally:  # --threads sets the kernels' count for this run only
+        fast.set_kernel_threads(saved_kernel_threads)
+
+
+def _run_bench(
+    threads: int | None,
+    device: str,
+    quick: bool,
+    trials: int | None,
+    solves: int | None,
+    n_os: int | None,
+    n_cs: int | None,
+    repeats: int | None,
+    nnls_batch: int | None,
+    chunk: int | None,
+    reference: bool,
+    scaling: bool,
+    plot_dir: str | Path | None,
+    seed: int,
+    quiet: bool,
+    touches: bool,
+) -> dict[str, Any]:
+    dev = resolve_device(device)
+    n_threads = set_threads(threads)
     t_fast = time.perf_counter()
     fast_info = fast.build_info()  # builds or loads the kernels: the fast path's first call
     fast_info["first_call_s"] = time.perf_counter() - t_fast
