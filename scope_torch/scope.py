@@ -123,6 +123,10 @@ class ScopeConfig:
             poker surface inside the tool (tool SDF < 0) summed over the stroke's poses
             (``ArmMeasurement.path``); the same unit cost as L_P's ``eta_p``: a pose pair under
             which the missed stroke would have gone through the tool is penalised by how much.
+        eta_approach: several touches (not in the paper; 0, the default, leaves the score
+            as it is): weight of the same free-space term for the stroke of a touch that hit,
+            over its poses before the stop (the poker reached the contact through free space),
+            per mm^2 of poker surface inside the tool.
         miss_path_poses: the stroke of a miss is resampled to this many evenly spaced poses.
         touch_tol: several touches: the largest difference (m) between two touches' gripper
             widths on one arm; a larger one means another grasp, which memory cannot model.
@@ -173,6 +177,7 @@ class ScopeConfig:
     num_threads: int | None = 1
     eta_prior: float = 0.0
     eta_miss: float = 0.015
+    eta_approach: float = 0.0
     miss_path_poses: int = 8
     touch_tol: float = 0.001
     rejuvenate: int = 100
@@ -234,7 +239,16 @@ class ScopeConfig:
                 raise ValueError(f"ScopeConfig.{name} must be {what}, got {getattr(self, name)!r}")
 
         need("mu", num("mu", self.mu) > 0.0, "> 0 (a friction coefficient)")
-        for name in ("eta_p", "eta_c", "eta_f", "eta_q", "eta_prior", "eps_pp", "eta_miss"):
+        for name in (
+            "eta_p",
+            "eta_c",
+            "eta_f",
+            "eta_q",
+            "eta_prior",
+            "eps_pp",
+            "eta_miss",
+            "eta_approach",
+        ):
             need(name, num(name, getattr(self, name)) >= 0.0, ">= 0")
         need("spread", num("spread", self.spread) < 0.0, "< 0 (likelihood exp(spread * cost))")
         need("qp_scale", num("qp_scale", self.qp_scale) > 0.0, "> 0")
@@ -723,7 +737,9 @@ class Scope:
                 xzt[k] = v.clone()
         pen_pts = self._penetration_points(event.poker.object, dtype)  # refinement's
         pen_set = None  # the poker's N_PP point set, clustered once per run
-        if any(PAIR_LOSSES[x].needs_points for x in c.losses) or (multi and any_miss):
+        if any(PAIR_LOSSES[x].needs_points for x in c.losses) or (
+            multi and (any_miss or c.eta_approach > 0)
+        ):
             pen_set = self._penetration_clusters(event.poker.object, dtype)
         if multi and init is not None and c.rejuvenate > 0 and bool((hit_w > 0).any()):
             xzt = self._rejuvenate(ev, event, xzt, hit_w, nominal, gen)
@@ -768,6 +784,13 @@ class Scope:
                 if any_miss:
                     L["free_space"] = self._free_space(ev, Tt, miss, pen_set)
                     S = S + c.eta_miss * L["free_space"]
+                if c.eta_approach > 0:
+                    # a hit's stroke before its stop pose went through free space too
+                    P = ev.poker.path.shape[-3]
+                    before = torch.arange(P, device=miss.device) < P - 1
+                    approach = (~miss)[..., None] & before
+                    L["approach_space"] = self._free_space(ev, Tt, approach, pen_set)
+                    S = S + c.eta_approach * L["approach_space"]
             if self.prior is not None and c.eta_prior:
                 lp = {
                     k: self.prior.log_prob(xzt[k], {"event": event, "object": k})
@@ -786,7 +809,7 @@ class Scope:
             }
             hist["weights"] = log_w.exp()
             hist["score"] = keptS
-            for name in (*PAIR_LOSSES, "n_pp", "free_space"):
+            for name in (*PAIR_LOSSES, "n_pp", "free_space", "approach_space"):
                 if L.get(name) is not None:
                     hist[name] = torch.gather(L[name].reshape(*B, n * n), -1, ip * n + jt)
             refined = None
@@ -872,7 +895,9 @@ class Scope:
         T_wt = ev.tool.T_world_ee[..., None, :, :] @ T["tool"]  # (*B, K, n, 4, 4)
         # poker frames in the tool's frame for every stroke pose and pair: (*B,K,P,np,nt,4,4)
         T_rel = geo.invert(T_wt)[..., None, None, :, :, :] @ T_wp[..., :, :, None, :, :]
-        mask = miss[..., None, None, None].expand(T_rel.shape[:-2])
+        if miss.dim() == path.dim() - 3:  # per touch: every pose of its stroke
+            miss = miss[..., None].expand(path.shape[:-2])
+        mask = miss[..., None, None].expand(T_rel.shape[:-2])
         area, _ = penetration_term(T_rel, pen_set, None, ev.tool.object, 0.0, 0.0, mask)
         return area.sum(-3).sum(-3)  # over the stroke poses, then over the touches
 

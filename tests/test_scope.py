@@ -453,6 +453,37 @@ def test_a_miss_penalises_the_poses_it_would_have_hit(touches):
     assert float(h1["free_space"].sum()) < 0.2 * float(h0["free_space"].sum())
 
 
+def test_the_approach_of_a_hit_is_free_space(touches):
+    """ScopeConfig.eta_approach: a hit's stroke before its stop pose is free space too. A
+    stroke that would have driven the poker through the true tool before stopping penetrates
+    at the true pose on its approach poses only; the term is off by default (no key, the same
+    result) and, switched on, recorded per kept pair."""
+    cfg = ScopeConfig(n_opp=3)
+    sc = Scope(cfg)
+    through = _miss_through_tool(touches[0])
+    through = ContactEvent(through.poker, through.tool, None, {}, False)  # flagged a hit
+    ev = sc._stack_touches([touches[1], through])
+    P = ev.poker.path.shape[-3]
+    zero = torch.zeros(3, 3, dtype=D)
+    nominal = {k: getattr(ev, k).object.T_ee_obj_nominal.to(D) for k in ("poker", "tool")}
+    T = {k: (geo.se2_to_matrix(zero) @ nominal[k]).expand(2, 3, 4, 4) for k in nominal}
+    pen = losses.point_clusters(*sc._penetration_set(ev.poker.object, D))
+    before = torch.arange(P) < P - 1
+    approach = torch.stack((torch.zeros(P, dtype=torch.bool), before))  # (K, P)
+    free = sc._free_space(ev, T, approach, pen)
+    assert float(free[0, 0]) > 50.0  # the true poses: the approach went through the tool
+    only_stop = torch.stack((torch.zeros(P, dtype=torch.bool), ~before))
+    stop = sc._free_space(ev, T, only_stop, pen)
+    assert float(free[0, 0]) > float(stop[0, 0])  # the stop pose is not what counts
+    plain = Scope(ScopeConfig(**FAST)).run_sequence(touches[:2], seed=3)
+    off = Scope(ScopeConfig(**FAST, eta_approach=0.0)).run_sequence(touches[:2], seed=3)
+    _same_result(plain, off)
+    assert "approach_space" not in plain.history[-1]
+    on = Scope(ScopeConfig(**FAST, eta_approach=0.015)).run_sequence(touches[:2], seed=3)
+    a = on.history[-1]["approach_space"]
+    assert a.shape == on.history[-1]["score"].shape and bool((a >= 0).all())
+
+
 def test_sequence_bad_inputs(touches):
     sc = Scope(ScopeConfig(**FAST))
     with pytest.raises(ValueError, match="non-empty list"):
