@@ -15,7 +15,7 @@ from scope_torch.cpf import (
     surface_tables,
 )
 from scope_torch.events import ArmMeasurement
-from scope_torch.nnls import friction_cone_edges
+from scope_torch.nnls import FrictionCone, friction_cone_edges
 from scope_torch.objects import load_object
 
 D = torch.float64
@@ -226,7 +226,7 @@ def test_cost_table_matches_the_exact_fit_for_every_sample(hex_key):
     pts, frames = tab["points"], tab["frames"]
     T = _hypotheses(4, seed=1)
     m, _, _ = make_measurement(hex_key, 120)
-    edges = friction_cone_edges(0.8, 8, dtype=D)
+    edges = FrictionCone(0.8, 8, dtype=D)  # as CPFGrasp passes it (the fused table needs it)
     A = torch.randn(6, 6, dtype=D, generator=torch.Generator().manual_seed(0))
     full = torch.diag(1.0 / ATI) + 0.2 * (A @ A.T) * (1.0 / ATI).sqrt().outer((1.0 / ATI).sqrt())
     full = 0.5 * (full + full.T)
