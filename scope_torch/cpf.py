@@ -36,6 +36,7 @@ from . import fast
 from . import geometry as geo
 from .events import ArmMeasurement, check_covariance
 from .nnls import FrictionCone, cone_nnls_from_frame, cone_nnls_gram
+from .particle_filter import ContactParticleFilter
 from .resample import low_variance_resample
 
 __all__ = [
@@ -565,6 +566,61 @@ def _cost_table(
     )
 
 
+class _GraspWrenchModel:
+    """CPFGrasp's measurement and surface model for :class:`~scope_torch.particle_filter.
+    ContactParticleFilter` (see :class:`~scope_torch.particle_filter.SurfaceModel`).
+
+    Particles are global indices into several objects' region samples (``_lockstep_tables``),
+    tensors ``(*batch, n_obj, N)``; the measurement is each object's hand wrench ``w_p`` with
+    weight ``weight_p`` (the same for every update), the cost the CPFGrasp QP of the contact
+    under the hypothesis' grasp ``(R_eo, p_eo)``; ``table`` (``(*batch, R_total)`` costs, or
+    None) is :func:`_cost_table`, looked up by the filter for every update but the last. The
+    motion is a precomputed offset ``(*batch, n_obj, N, 3)`` per move, then the snap.
+    """
+
+    def __init__(
+        self,
+        pts: torch.Tensor,
+        frames: torch.Tensor,
+        gidx: torch.Tensor,
+        snapper: _MultiSnapper,
+        R_eo: torch.Tensor,
+        p_eo: torch.Tensor,
+        w_p: torch.Tensor,
+        weight_p: torch.Tensor,
+        edges: FrictionCone,
+        config: CPFConfig,
+        table: torch.Tensor | None,
+    ) -> None:
+        self.pts, self.frames, self.gidx, self.snapper = pts, frames, gidx, snapper
+        self.R_eo, self.p_eo, self.w_p, self.weight_p, self.edges = R_eo, p_eo, w_p, weight_p, edges
+        self.spread, self.qp_scale, self.table = config.spread, config.qp_scale, table
+
+    def score(self, idx: torch.Tensor, step: int) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+        R_c = self.R_eo @ _rows(self.frames, idx)
+        r_e = (self.R_eo @ _rows(self.pts, idx)[..., None])[..., 0] + self.p_eo
+        _, f_c, cost = grasp_wrench_fit(R_c, r_e, self.w_p, self.weight_p, self.edges)
+        return cost, (R_c, r_e, f_c)
+
+    def log_likelihood(self, cost: torch.Tensor) -> torch.Tensor:
+        return self.spread * cost / self.qp_scale
+
+    def move(self, idx: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        return self.snapper.snap(_rows(self.pts, idx) + offsets)
+
+    def cost_table(self) -> torch.Tensor | None:
+        return self.table
+
+    def record(
+        self, idx: torch.Tensor, cost: torch.Tensor, log_w: torch.Tensor, extras: Any
+    ) -> dict[str, torch.Tensor]:
+        if extras is None:  # a table update: the points were not computed
+            r_e = (self.R_eo @ self.pts[idx][..., None])[..., 0] + self.p_eo
+        else:
+            r_e = extras[1]
+        return {"indices": self.gidx[idx], "points_ee": r_e, "log_weights": log_w, "costs": cost}
+
+
 #: ``CPFConfig.evaluate="auto"`` scores the whole region once per run (a cost table) when the
 #: region has at most this many samples per particle-step of the filter; else per particle.
 TABLE_RATIO = 4.0
@@ -819,25 +875,13 @@ class CPFGrasp:
             size_t = torch.tensor(sizes, device=device)[:, None]
             start_t = torch.tensor(starts, device=device)[:, None]
             idx = torch.minimum((init * size_t).long(), size_t - 1) + start_t
-        flat = (*batch, n_obj * c.n_particles)
         shape = (*batch, n_obj, c.n_particles)
-        history: list[dict[str, torch.Tensor]] | None = [] if c.record_history else None
-        if table is not None and use_table:
-            logit_table = c.spread * table / c.qp_scale  # the same formula as below
         offsets = (2.0 * motion - 1.0) * c.step_size
-        k_pos = torch.arange(c.n_particles, dtype=dtype, device=device)
-        positions = (res_u[..., None] + k_pos) / c.n_particles  # systematic resampling
-        log_w = torch.zeros(shape, dtype=dtype, device=device)
-
-        def fit(idx: torch.Tensor):
-            R_c = R_eo @ _rows(frames, idx)
-            r_e = (R_eo @ _rows(pts, idx)[..., None])[..., 0] + p_eo
-            alpha, f_c, cost = grasp_wrench_fit(R_c, r_e, w_p, weight_p, edges)
-            return R_c, r_e, f_c, cost
-
         if kern is not None:  # every step of every row in one fused call (scope_torch.fast)
             rows = math.prod(batch) * n_obj
             K = edges.consts(dtype)
+            k_pos = torch.arange(c.n_particles, dtype=dtype, device=device)
+            positions = (res_u[..., None] + k_pos) / c.n_particles  # systematic resampling
             out_k = fast.call(
                 "cpf_filter",
                 pts,
@@ -862,34 +906,18 @@ class CPFGrasp:
             idx, f_c, cost, log_w = (t.reshape(*shape, *t.shape[2:]) for t in out_k)
             R_c = R_eo @ _rows(frames, idx)
             r_e = (R_eo @ _rows(pts, idx)[..., None])[..., 0] + p_eo
-        # The loop is the hot path (n_steps sequential steps): a few tensor ops per step for
-        # every particle of every hypothesis of every object; low-variance resampling and the
-        # normalisation are written inline (the weights are finite here: the QP costs are).
-        for step in range(c.n_steps if kern is None else 0):
-            if step > 0:
-                cdf = log_w.exp().cumsum(-1)
-                cdf = cdf / cdf[..., -1:]
-                pos = positions[step]
-                pick = torch.searchsorted(cdf, pos, right=True).clamp_(max=c.n_particles - 1)
-                idx = torch.gather(idx, -1, pick)
-            if c.step_size > 0:
-                idx = snapper.snap(_rows(pts, idx) + offsets[step])
-            last = step == c.n_steps - 1
-            if table is not None and use_table and not last:
-                logit = torch.gather(logit_table, -1, idx.reshape(flat)).reshape(shape)
-                r_e = None
-            else:  # per-particle QPs (and always the last step: exact outputs)
-                R_c, r_e, f_c, cost = fit(idx)
-                logit = c.spread * cost / c.qp_scale
-            logit = logit - logit.amax(-1, keepdim=True)
-            log_w = logit - logit.logsumexp(-1, keepdim=True)
-            if history is not None:
-                if r_e is None:
-                    r_e = (R_eo @ pts[idx][..., None])[..., 0] + p_eo
-                    cost = table.gather(-1, idx.reshape(flat)).reshape(shape)
-                history.append(
-                    {"indices": gidx[idx], "points_ee": r_e, "log_weights": log_w, "costs": cost}
-                )
+            history = None
+        else:  # the generic loop: move, score, then (resample, move, score) x (n_steps - 1)
+            table = table if use_table else None  # (a scored init's table is not looked up)
+            model = _GraspWrenchModel(
+                pts, frames, gidx, snapper, R_eo, p_eo, w_p, weight_p, edges, c, table
+            )
+            pf = ContactParticleFilter(
+                c.n_particles, c.n_steps, move_first=True, record_history=c.record_history
+            )
+            res = pf.run(model, idx, res_u[1:], offsets if c.step_size > 0 else None)
+            idx, log_w, cost, history = res.indices, res.log_weights, res.costs, res.history
+            R_c, r_e, f_c = res.extras
         f_e = (R_c @ f_c[..., None])[..., 0]
         T_w = T_we[..., None, :, :]
         p_w = (T_w[..., :3, :3] @ r_e[..., None])[..., 0] + T_w[..., :3, 3]

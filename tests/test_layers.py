@@ -16,6 +16,7 @@ BOTTOM = (
     "geometry",
     "nnls",
     "resample",
+    "particle_filter",
     "devices",
     "events",
     "objects",
