@@ -64,7 +64,7 @@ import torch
 
 from .cpf import NoContactError
 from .nnls import cone_nnls, friction_cone_edges
-from .resample import low_variance_resample, normalize_log_weights
+from .particle_filter import ContactParticleFilter
 from .robot.surfaces import (
     RobotSurface,
     contact_jacobians,
@@ -336,6 +336,83 @@ def _as_float(x: Any, name: str, dtype=None, device=None) -> torch.Tensor:
     return t
 
 
+class _JointTorqueModel:
+    """RobotCPF's measurement and surface model for :class:`~scope_torch.particle_filter.
+    ContactParticleFilter` (see :class:`~scope_torch.particle_filter.SurfaceModel`).
+
+    Particles ``(B, N)`` index each trial's surface samples ``X (B, S, 3)``; update ``k``'s
+    measurement is the residual ``gs[:, k] (B, n)`` with weight ``wf (B, n)`` (``Sigma^-1``), the
+    cost the CPF QP of the force through the contact Jacobian ``J_c^T``. The motion is the raw
+    uniform draw ``(B, N, 3)`` of a move (a box step of ``step_size``), then the snap to the
+    nearest valid sample of the two grids (``fine`` first, ``coarse`` for the rest); a point
+    with no valid sample near stays where it was.
+    """
+
+    def __init__(
+        self,
+        X: torch.Tensor,
+        st: dict[str, torch.Tensor],
+        R: torch.Tensor,
+        p: torch.Tensor,
+        z: torch.Tensor,
+        prism: torch.Tensor,
+        edges: torch.Tensor,
+        gs: torch.Tensor,
+        wf: torch.Tensor,
+        fine: TrialGrid,
+        coarse: TrialGrid,
+        config: RobotCPFConfig,
+    ) -> None:
+        self.X, self.st, self.R, self.p, self.z, self.prism = X, st, R, p, z, prism
+        self.edges, self.gs, self.wt = edges, gs, wf[:, None, :]
+        self.fine, self.coarse = fine, coarse
+        self.step_size, self.spread, self.qp_scale = (
+            config.step_size,
+            config.spread,
+            config.qp_scale,
+        )
+        self.rows = torch.arange(X.shape[0], device=X.device)[:, None]
+
+    def score(self, idx: torch.Tensor, k: int) -> tuple[torch.Tensor, tuple[Any, ...]]:
+        rows, st = self.rows, self.st
+        gam = self.gs[:, k, None, :]
+        x = self.X[rows, idx]  # (B, N, 3)
+        body = st["body"][idx]
+        JT = contact_jacobians(self.z[:, None], self.p[:, None], x, body, self.prism)
+        Rc = self.R[rows, body] @ st["frames"][idx]  # (B, N, 3, 3)
+        res = cone_nnls(JT @ Rc, self.edges, gam, self.wt, check=False)
+        bad = ~torch.isfinite(res.cost)
+        if bool(bad.any()):  # a degenerate fit never wins, and never poisons the means
+            res = type(res)(
+                torch.where(bad[..., None], 0.0, res.alpha),
+                torch.where(bad[..., None], 0.0, res.force),
+                torch.where(bad, torch.inf, res.cost),
+            )
+        return res.cost, (x, Rc, res)
+
+    def log_likelihood(self, cost: torch.Tensor) -> torch.Tensor:
+        return self.spread * cost / self.qp_scale
+
+    def move(self, idx: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        X, rows, fine = self.X, self.rows, self.fine
+        with torch.no_grad():
+            xm = X[rows, idx] + (2.0 * u - 1.0) * self.step_size
+            new, found = fine.query(xm)
+            d2 = (X[rows, new] - xm).square().sum(-1)
+            redo = ~found | (d2 > fine.cell**2)
+            if bool(redo.any()):
+                tb, pb = torch.nonzero(redo, as_tuple=True)
+                n2, f2 = self.coarse.query_points(tb, xm[tb, pb])
+                new[tb, pb] = n2
+                found[tb, pb] = f2
+            return torch.where(found, new, idx)
+
+    def record(
+        self, idx: torch.Tensor, cost: torch.Tensor, log_w: torch.Tensor, extras: Any
+    ) -> dict[str, torch.Tensor]:
+        return {"indices": idx, "points": extras[0], "log_weights": log_w}
+
+
 class RobotCPF:
     """The CPF on the robot's links; ``run`` filters any batch of trials in one call."""
 
@@ -568,54 +645,14 @@ class RobotCPF:
             cum = valid.long().cumsum(1)
             idx = torch.searchsorted(cum, rank + 1)
         edges = friction_cone_edges(c.mu, c.n_edges, dtype=dtype, device=device)
-        rows = torch.arange(B, device=device)[:, None]
-        wt = wf[:, None, :]
-        history: list[dict[str, torch.Tensor]] | None = [] if c.record_history else None
-
-        def score(idx, k):
-            gam = gs[:, k, None, :]
-            x = X[rows, idx]  # (B, N, 3)
-            body = st["body"][idx]
-            JT = contact_jacobians(z[:, None], p[:, None], x, body, prism)  # (B, N, n, 3)
-            Rc = R[rows, body] @ st["frames"][idx]  # (B, N, 3, 3)
-            res = cone_nnls(JT @ Rc, edges, gam, wt, check=False)
-            bad = ~torch.isfinite(res.cost)
-            if bool(bad.any()):  # a degenerate fit never wins, and never poisons the means
-                res = type(res)(
-                    torch.where(bad[..., None], 0.0, res.alpha),
-                    torch.where(bad[..., None], 0.0, res.force),
-                    torch.where(bad, torch.inf, res.cost),
-                )
-            return x, Rc, res
-
-        x, Rc, res = score(idx, 0)
-        log_w = normalize_log_weights(c.spread * res.cost / c.qp_scale)
-        if history is not None:
-            history.append({"indices": idx, "points": x, "log_weights": log_w})
-        for step in range(1, M):
-            pick = low_variance_resample(log_w, n=c.n_particles, u=d_res[step - 1])
-            idx = torch.gather(idx, -1, pick)
-            if c.step_size > 0:
-                with torch.no_grad():
-                    xm = X[rows, idx] + (2.0 * d_mot[step - 1] - 1.0) * c.step_size
-                    new, found = fine.query(xm)
-                    d2 = (X[rows, new] - xm).square().sum(-1)
-                    redo = ~found | (d2 > fine.cell**2)
-                    if bool(redo.any()):
-                        tb, pb = torch.nonzero(redo, as_tuple=True)
-                        n2, f2 = coarse.query_points(tb, xm[tb, pb])
-                        new[tb, pb] = n2
-                        found[tb, pb] = f2
-                    idx = torch.where(found, new, idx)
-            x, Rc, res = score(idx, step)
-            log_w = normalize_log_weights(c.spread * res.cost / c.qp_scale)
-            if history is not None:
-                history.append({"indices": idx, "points": x, "log_weights": log_w})
-        if M == 1:  # only the first sweep: keep the n_particles best-resampled
-            pick = low_variance_resample(log_w, n=c.n_particles, u=d_res[0])
-            idx = torch.gather(idx, -1, pick)
-            x, Rc, res = score(idx, 0)
-            log_w = normalize_log_weights(c.spread * res.cost / c.qp_scale)
+        model = _JointTorqueModel(X, st, R, p, z, prism, edges, gs, wf, fine, coarse, c)
+        pf = ContactParticleFilter(
+            c.n_particles, M, move_first=False, settle=True, record_history=c.record_history
+        )  # score the n_init first sweep, then (resample, move, score) x (M - 1)
+        out = pf.run(model, idx, d_res, d_mot if c.step_size > 0 else None)
+        idx, log_w, history = out.indices, out.log_weights, out.history
+        x, Rc, res = out.extras
+        rows = model.rows
         N = c.n_particles
         f_w = (Rc @ res.force[..., None])[..., 0]
         shape = (*batch, N)
