@@ -477,9 +477,91 @@ def _penetration_term(ctx: PairContext) -> torch.Tensor:
     return l_p
 
 
+def surface_clusters(obj: Any, dtype: torch.dtype) -> PointClusters:
+    """:class:`PointClusters` of ``obj.surface_points`` in ``dtype``, built once and kept in the
+    model's ``derived_tables`` (built per call for an object without that store)."""
+    key = ("surface_clusters", dtype)
+    tables = getattr(obj, "derived_tables", None)
+    if isinstance(tables, dict) and key in tables:
+        return tables[key]
+    out = point_clusters(torch.as_tensor(obj.surface_points).to(dtype))
+    if isinstance(tables, dict):
+        tables[key] = out
+    return out
+
+
+def _cone_costs(R: torch.Tensor, p: torch.Tensor, cone: Any, w: torch.Tensor, W: torch.Tensor):
+    """The friction-cone fit's cost ``(...)`` (the fused kernel on the CPU, else eager)."""
+    if fast.enabled() and R.device.type == "cpu" and not torch.is_grad_enabled():
+        return fast.cone_fit(R, p, cone, w, W)[1]
+    from .nnls import cone_nnls_from_frame
+
+    return cone_nnls_from_frame(R, p, cone, w, W, weight_kind="diagonal", check=False).cost
+
+
+def joint_contact(
+    event: Any, T_poker: torch.Tensor, T_tool: torch.Tensor, mu: float, n_f: int, gap_sigma: float
+) -> dict[str, torch.Tensor]:
+    """One contact, from the geometry of a pose pair, explaining both arms' wrenches.
+
+    For every pair ``(i, j)`` of ``T_poker (*B, Np, 4, 4)`` and ``T_tool (*B, Nt, 4, 4)``: the
+    poker's surface point deepest in (or nearest to) the tool, ``gap`` its tool SDF (m), and its
+    projection ``c`` onto the tool's surface, with the tool's normal there. A single point
+    contact at ``c`` must explain the tool arm's wrench (a force in the friction cone about
+    the tool's outward normal) and the poker arm's (one about the poker's, the reverse
+    normal): ``qp_tool`` and ``qp_poker`` are those fits' whitened residuals (the CPFGrasp QP
+    at one fixed point each). ``L_J = qp_tool + qp_poker + (gap / gap_sigma)^2``.
+
+    Returns ``{"L_J", "gap", "qp_tool", "qp_poker"}``, each ``(*B, Np, Nt)``.
+    """
+    from .nnls import FrictionCone
+
+    dt = T_poker.dtype
+    poker, tool = event.poker.object, event.tool.object
+    lead = (*event.batch_shape, 1, 4, 4)
+    T_wp = event.poker.T_world_ee.reshape(lead) @ T_poker  # (*B, Np, 4, 4)
+    T_wt = event.tool.T_world_ee.reshape(lead) @ T_tool
+    T_rel = geo.invert(T_wt)[..., None, :, :, :] @ T_wp[..., :, None, :, :]  # poker -> tool
+    pts = torch.as_tensor(poker.surface_points).to(dt)
+    with torch.no_grad():
+        gap, i = tool.min_sdf(T_rel, pts, surface_clusters(poker, dt))
+    q = (T_rel[..., :3, :3] @ pts[i][..., None])[..., 0] + T_rel[..., :3, 3]  # tool frame
+    d, g = tool.sdf(q)
+    n = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    c = q - d[..., None] * n  # on the tool's surface
+    # the tool arm: contact frame (z = the tool's outward normal) and point in its E frame
+    Tt = T_tool[..., None, :, :, :]
+    R_t = Tt[..., :3, :3] @ geo.rotation_from_z(n)
+    r_t = (Tt[..., :3, :3] @ c[..., None])[..., 0] + Tt[..., :3, 3]
+    # the poker arm: the same world point, the reverse normal, in the poker's E frame
+    T_et = (
+        geo.invert(event.poker.T_world_ee).reshape(lead)[..., None, :, :] @ T_wt[..., None, :, :, :]
+    )  # tool frame -> poker E frame, (*B, 1, Nt, 4, 4)
+    R_p = T_et[..., :3, :3] @ geo.rotation_from_z(-n)
+    r_p = (T_et[..., :3, :3] @ c[..., None])[..., 0] + T_et[..., :3, 3]
+    cone = FrictionCone(mu, n_f, dtype=dt, device=T_poker.device)
+    b = len(event.batch_shape)
+    out = {"gap": gap}
+    for k, R, r in (("qp_tool", R_t, r_t), ("qp_poker", R_p, r_p)):
+        m = getattr(event, "tool" if k == "qp_tool" else "poker")
+        w = m.wrench.reshape(*m.wrench.shape[:b], 1, 1, 6)
+        W = (1.0 / torch.diagonal(m.wrench_cov, dim1=-2, dim2=-1)).reshape(*w.shape)
+        out[k] = _cone_costs(R, r, cone, w.expand(*R.shape[:-2], 6), W.expand(*R.shape[:-2], 6))
+    out["L_J"] = out["qp_tool"] + out["qp_poker"] + (gap / gap_sigma).square()
+    return out
+
+
+def _joint_contact_term(ctx: PairContext) -> torch.Tensor:
+    c = ctx.config
+    j = joint_contact(ctx.event, ctx.T_poker, ctx.T_tool, c.mu, c.n_f, c.joint_gap_sigma)
+    ctx.extras["joint_gap"] = j["gap"]
+    return j["L_J"]
+
+
 register_pair_loss(PairLoss("penetration", "L_P", "eta_p", _penetration_term, needs_points=True))
 register_pair_loss(PairLoss("contact", "L_C", "eta_c", _contact_term))
 register_pair_loss(PairLoss("force", "L_F", "eta_f", _force_term))
+register_pair_loss(PairLoss("joint_contact", "L_J", "eta_joint", _joint_contact_term))
 
 #: the paper's three losses, in its order (ScopeConfig.losses' default)
 LOSS_NAMES = ("penetration", "contact", "force")

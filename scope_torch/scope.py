@@ -89,7 +89,8 @@ class ScopeConfig:
             ``S_OPP += eta_q (QP_min(H_p) + QP_min(H_t)) / 2``, the negative profile
             log-likelihood of each pose (its best contact particle's whitened NNLS residual), so
             that poses whose CPF cannot explain their arm's wrench at all are penalised.
-        losses: which of "penetration", "contact", "force" enter S_OPP (the ablation switch).
+        losses: which of "penetration", "contact", "force" (the paper's) and "joint_contact"
+            enter S_OPP (the ablation switch).
         spread: pair likelihood exp(spread * S_OPP) and contact likelihood
             exp(spread * QP / qp_scale) (authors: -0.5).
         qp_scale: CPF cost scale (authors: 10).
@@ -123,6 +124,12 @@ class ScopeConfig:
             poker surface inside the tool (tool SDF < 0) summed over the stroke's poses
             (``ArmMeasurement.path``); the same unit cost as L_P's ``eta_p``: a pose pair under
             which the missed stroke would have gone through the tool is penalised by how much.
+        eta_joint, joint_gap_sigma: weight of the joint contact loss L_J (not in the paper; it
+            enters S_OPP only when "joint_contact" is in ``losses``): for each pose pair the
+            point where the two surfaces meet (the poker's surface point deepest in or nearest
+            to the tool, projected onto the tool) must explain both arms' wrenches with one
+            friction-cone force each, and the surfaces must touch, ``L_J = QP_tool + QP_poker +
+            (gap / joint_gap_sigma)^2`` (:func:`~scope_torch.losses.joint_contact`).
         eta_approach: several touches (not in the paper; 0, the default, leaves the score
             as it is): weight of the same free-space term for the stroke of a touch that hit,
             over its poses before the stop (the poker reached the contact through free space),
@@ -150,6 +157,8 @@ class ScopeConfig:
     eta_p: float = 0.015
     eta_c: float = 20.0
     eta_f: float = 1.0
+    eta_joint: float = 0.0
+    joint_gap_sigma: float = 0.001
     eps_pp: float = 48.0
     penetration_threshold: float = 0.0011
     penetration_set: str = "area"
@@ -248,8 +257,10 @@ class ScopeConfig:
             "eps_pp",
             "eta_miss",
             "eta_approach",
+            "eta_joint",
         ):
             need(name, num(name, getattr(self, name)) >= 0.0, ">= 0")
+        need("joint_gap_sigma", num("joint_gap_sigma", self.joint_gap_sigma) > 0.0, "> 0 (metres)")
         need("spread", num("spread", self.spread) < 0.0, "< 0 (likelihood exp(spread * cost))")
         need("qp_scale", num("qp_scale", self.qp_scale) > 0.0, "> 0")
         need("contact_step", num("contact_step", self.contact_step) >= 0.0, ">= 0 (metres)")

@@ -213,3 +213,31 @@ def test_a_registered_pair_loss_enters_the_score():
     finally:
         losses.PAIR_LOSSES.pop("odd_tool", None)
     assert "odd_tool" not in losses.PAIR_LOSSES
+
+
+def test_joint_contact_is_near_zero_at_the_truth_and_grows_away_from_it():
+    """L_J on a simulated contact: at the true poses the surfaces touch (|gap| within the SDF
+    grid's error bound) and one contact explains both wrenches (whitened QP residuals of a few
+    units at most: the noise is the calibrated Sigma_m); moving either object 1 cm or 0.1 rad in
+    the hand plane separates or interpenetrates the surfaces or misplaces the contact, and every
+    such pair scores at least 50x higher. With the fast path off the numbers agree (1e-9)."""
+    from scope_torch import fast, sim
+
+    ev = sim.sample_dual_arm_event(seed=0)
+    tr = ev.truth
+    Tp, Tt = tr.T_ee_obj["poker"][None], tr.T_ee_obj["tool"][None]
+    j = losses.joint_contact(ev, Tp, Tt, 0.4, 8, 1e-3)
+    assert abs(float(j["gap"])) <= ev.tool.object.sdf_error_bound
+    assert float(j["qp_tool"]) < 6.0 and float(j["qp_poker"]) < 6.0
+    steps = torch.tensor(
+        [[0.01, 0, 0], [-0.01, 0, 0], [0, 0.01, 0], [0, -0.01, 0], [0, 0, 0.1], [0, 0, -0.1]],
+        dtype=torch.float64,
+    )
+    moved = geo.se2_to_matrix(steps)
+    away_t = losses.joint_contact(ev, Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]  # (1, 6)
+    away_p = losses.joint_contact(ev, moved @ Tp, Tt, 0.4, 8, 1e-3)["L_J"]  # (6, 1)
+    assert away_t.shape == (1, 6) and away_p.shape == (6, 1)
+    assert float(torch.cat((away_t.flatten(), away_p.flatten())).min()) > 50 * float(j["L_J"])
+    with fast.use_fast(False):
+        eager = losses.joint_contact(ev, Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]
+    torch.testing.assert_close(eager, away_t, rtol=1e-9, atol=1e-9)
