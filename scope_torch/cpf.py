@@ -22,6 +22,11 @@ wrench basis is a constant (two matrix products per hypothesis and one closed-fo
 selection, :func:`scope_torch.nnls.cone_nnls_gram`), and the ``n_steps`` filter steps look the
 costs up. ``CPFGrasp.run_many`` runs several objects' filters in lock-step (SCOPE's poker and
 tool), so each step is one set of tensor ops for both.
+
+The filter loop (schedule, resampling, normalisation, history) is the shared
+:class:`~scope_torch.particle_filter.ContactParticleFilter`, the one RobotCPF runs too; this
+module supplies its grasp-wrench model (``_GraspWrenchModel``). With the fast path
+(:mod:`scope_torch.fast`) the whole loop is one fused call instead, with the same results.
 """
 
 from __future__ import annotations
@@ -875,9 +880,9 @@ class CPFGrasp:
             size_t = torch.tensor(sizes, device=device)[:, None]
             start_t = torch.tensor(starts, device=device)[:, None]
             idx = torch.minimum((init * size_t).long(), size_t - 1) + start_t
-        shape = (*batch, n_obj, c.n_particles)
         offsets = (2.0 * motion - 1.0) * c.step_size
         if kern is not None:  # every step of every row in one fused call (scope_torch.fast)
+            shape = (*batch, n_obj, c.n_particles)
             rows = math.prod(batch) * n_obj
             K = edges.consts(dtype)
             k_pos = torch.arange(c.n_particles, dtype=dtype, device=device)

@@ -43,7 +43,9 @@ trials and particles with ragged candidate lists (no Python loop over either).
 
 Initialisation: ``n_init`` samples drawn uniformly over the valid surface are scored once and
 low-variance resampled down to ``n_particles`` (a cheap first sweep over the whole arm); then
-``n_steps - 1`` rounds of resample, move, score.
+``n_steps - 1`` rounds of resample, move, score. The loop is the shared
+:class:`~scope_torch.particle_filter.ContactParticleFilter` (CPFGrasp's too) with this module's
+joint-torque model (``_JointTorqueModel``), scoring before its first move.
 
 Observability (report per link): a contact on the link moved by joints ``1..k`` is seen by
 ``k`` torques only. A pure force has 5 degrees of freedom (its line of action and magnitude), so

@@ -27,9 +27,10 @@ Schedule (``n_steps`` updates, update ``k`` scored with the model's measurement 
         log_w = normalise(log p(measurement k | idx))
     if settle and n_steps == 1:        resample to n_particles, score again (no motion)
 
-``move_first`` (CPFGrasp: its initial particles are moved before the first score) and
-``settle`` (RobotCPF: its ``n_init`` initial particles are scored first, and a single-update run
-still returns ``n_particles`` resampled particles) are the two filters' only differences in order.
+The two filters differ in order only: CPFGrasp moves its initial particles before the first
+score (``move_first=True``); RobotCPF scores its ``n_init`` initial particles where they were
+drawn (``move_first=False``) and returns ``n_particles`` resampled particles even from a single
+update (``settle=True``).
 """
 
 from __future__ import annotations
