@@ -60,7 +60,13 @@ import torch
 from . import geometry as geo
 from .cpf import ContactBelief, measurement_weight, shared_cone_edges
 from .grasp import finger_centres, grasp_valid
-from .losses import contact_consistency, force_alignment, penetration_smooth, point_clusters
+from .losses import (
+    PAIR_LOSSES,
+    contact_consistency,
+    force_alignment,
+    penetration_smooth,
+    point_clusters,
+)
 from .nnls import cone_nnls_from_frame
 from .resample import normalize_log_weights
 
@@ -77,7 +83,14 @@ __all__ = [
 ]
 
 OBJECTS = ("poker", "tool")
+#: the objective's terms: smooth stand-ins of the pair losses of the same names in
+#: :data:`~scope_torch.losses.PAIR_LOSSES` (computed in :func:`pair_terms`: the registry's
+#: ``PairLoss`` has no field for a differentiable variant), and the CPF evidence "cpf" (no pair
+#: loss)
 REFINE_TERMS = ("penetration", "contact", "force", "cpf")
+#: the RefineConfig field that weighs each term; where it is None, the pair loss's own
+#: ScopeConfig weight (``PAIR_LOSSES[name].weight``: eta_c, eta_f)
+_TERM_WEIGHTS = {"penetration": "eta_pen", "contact": "eta_c", "force": "eta_f", "cpf": "eta_cpf"}
 
 
 @dataclass
@@ -419,13 +432,11 @@ def pair_terms(
 
 
 def _weights(rc: RefineConfig, sc: Any) -> dict[str, float]:
-    w = {
-        "penetration": rc.eta_pen,
-        "contact": sc.eta_c if rc.eta_c is None else rc.eta_c,
-        "force": sc.eta_f if rc.eta_f is None else rc.eta_f,
-        "cpf": rc.eta_cpf,
-    }
-    return {t: float(w[t]) for t in rc.terms}
+    out = {}
+    for t in rc.terms:
+        w = getattr(rc, _TERM_WEIGHTS[t])
+        out[t] = float(getattr(sc, PAIR_LOSSES[t].weight) if w is None else w)
+    return out
 
 
 def pair_objective(

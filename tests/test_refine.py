@@ -417,3 +417,24 @@ def test_bad_inputs(events, base_result):
         pair_terms(events, {**xzt, "poker": bad}, contacts, res.config)
     with pytest.raises(TypeError, match="RefineConfig"):
         refine_pairs(events, xzt, contacts, res.config, refine_config="fast")
+
+
+def test_terms_are_the_pair_losses_of_the_registry_and_their_weights(events):
+    """Every refinement term but the CPF evidence is the smooth stand-in of the registered pair
+    loss of its name, weighed by that loss's ScopeConfig field unless RefineConfig overrides."""
+    from scope_torch.losses import PAIR_LOSSES
+    from scope_torch.refine import REFINE_TERMS
+
+    assert [t for t in REFINE_TERMS if t != "cpf"] == ["penetration", "contact", "force"]
+    assert all(t in PAIR_LOSSES for t in REFINE_TERMS if t != "cpf")
+    K = 2
+    contacts = _contacts(events, K)
+    x0 = _pairs_near_truth(events, K, seed=2)
+    for cfg, rc, w in (
+        (ScopeConfig(**SMALL, eta_c=7.0, eta_f=3.0), RefineConfig(terms=FULL), (7.0, 3.0)),
+        (ScopeConfig(**SMALL), RefineConfig(terms=FULL, eta_c=0.5, eta_f=0.25), (0.5, 0.25)),
+    ):
+        J, t = pair_objective(events, x0, contacts, cfg, rc)
+        want = rc.grasp_weight * t["grasp"] + rc.eta_pen * t["penetration"]
+        want = want + w[0] * t["contact"] + w[1] * t["force"] + rc.eta_cpf * t["cpf"]
+        torch.testing.assert_close(J, want, rtol=1e-12, atol=0.0)
