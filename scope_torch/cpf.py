@@ -526,7 +526,8 @@ def _cost_table(
     H = math.prod(batch)
     if _fast_kernels(w, weight, T, False) is not None:  # one fused call per object
         pts, _, frames, _ = _tables_as(tab, T.dtype, T.device)
-        K = edges.consts(T.dtype)
+        cone = edges if isinstance(edges, FrictionCone) else FrictionCone.of(edges)
+        K = cone.consts(T.dtype)
         cols = []
         for o, (st, sz) in enumerate(zip(tab["starts"], tab["sizes"], strict=True)):
             To = T.select(nb, o).reshape(H, 4, 4)

@@ -720,7 +720,9 @@ def test_failed_build_falls_back_to_eager(monkeypatch, events3, kernel_calls):
 
     monkeypatch.setattr(fast, "_build", broken_build)
     fast._state.clear()
-    fast._state.update({"module": None, "tried": False, "error": None, "load_s": None})
+    fast._state.update(
+        {"module": None, "tried": False, "error": None, "load_s": None, "cached": None}
+    )
     with pytest.warns(RuntimeWarning, match="could not be built, using the eager path"):
         assert fast.kernels() is None
     info = fast.build_info()

@@ -211,7 +211,7 @@ def build_info() -> dict[str, Any]:
         "available": ok,
         "enabled": enabled(),
         "load_s": _state["load_s"],
-        "cached": _state["cached"],
+        "cached": _state.get("cached"),
         "build_dir": str(cache_dir() / "ext"),
         "error": _state["error"],
         "source": str(_SRC),
