@@ -493,7 +493,7 @@ def surface_clusters(obj: Any, dtype: torch.dtype) -> PointClusters:
 def _cone_costs(R: torch.Tensor, p: torch.Tensor, cone: Any, w: torch.Tensor, W: torch.Tensor):
     """The friction-cone fit's cost ``(...)`` (the fused kernel on the CPU, else eager)."""
     if fast.enabled() and R.device.type == "cpu" and not torch.is_grad_enabled():
-        return fast.cone_fit(R, p, cone, w, W)[1]
+        return fast.cone_fit(R, p, cone, w, W, check=False)[1]
     from .nnls import cone_nnls_from_frame
 
     return cone_nnls_from_frame(R, p, cone, w, W, weight_kind="diagonal", check=False).cost

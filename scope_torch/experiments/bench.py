@@ -206,7 +206,7 @@ def _bench_nnls(event: Any, cfg: Any, n: int, repeats: int, device: torch.device
         if fast.enabled() and device.type == "cpu":
             cone = FrictionCone(edges=E)
             t, _, _ = _timed(
-                lambda R=R, p=p, w=w, W=W, cone=cone: fast.cone_fit(R, p, cone, w, W),
+                lambda R=R, p=p, w=w, W=W, cone=cone: fast.cone_fit(R, p, cone, w, W, check=False),
                 repeats,
                 1,
                 device,

@@ -218,13 +218,16 @@ def build_info() -> dict[str, Any]:
     }
 
 
-def cone_fit(R: Any, p: Any, cone: Any, w: Any, weight: Any) -> tuple[Any, Any]:
+def cone_fit(
+    R: Any, p: Any, cone: Any, w: Any, weight: Any, *, check: bool = True
+) -> tuple[Any, Any]:
     """The friction-cone fit of :func:`scope_torch.nnls.cone_nnls_from_frame` for a shared cone
     and a diagonal weight, in the fused kernel: ``(force (..., 3), cost (...))``, no ``alpha``,
     no autograd, CPU float32/float64. The same closed-form candidates, without the refinement
     step and the certificate (the kernel is what CPFGrasp's hot loop uses; agreement with the
     eager solver is tested). ``R (..., 3, 3)``, ``p (..., 3)``, ``w (..., 6)``, ``weight
-    (..., 6)`` broadcast; ``cone`` a :class:`~scope_torch.nnls.FrictionCone`.
+    (..., 6)`` broadcast; ``cone`` a :class:`~scope_torch.nnls.FrictionCone`. ``check``:
+    refuse NaN/inf values and non-positive weights (shapes and dtypes are always checked).
 
     Raises RuntimeError where the kernels are unavailable (see :func:`available`)."""
     import torch
@@ -248,11 +251,12 @@ def cone_fit(R: Any, p: Any, cone: Any, w: Any, weight: Any) -> tuple[Any, Any]:
             raise ValueError(
                 f"{k} must have shape (..., {', '.join(map(str, tail))}), got {tuple(ts[k].shape)}"
             )
-    for k, t in ts.items():
-        if not bool(torch.isfinite(t).all()):
-            raise ValueError(f"{k} contains NaN or inf")
-    if not bool((weight > 0).all()):
-        raise ValueError("weight must be positive (the diagonal of Sigma_m^-1)")
+    if check:  # values (one reduction per tensor; check=False in hot loops, as in nnls)
+        for k, t in ts.items():
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{k} contains NaN or inf")
+        if not bool((weight > 0).all()):
+            raise ValueError("weight must be positive (the diagonal of Sigma_m^-1)")
     try:
         batch = torch.broadcast_shapes(R.shape[:-2], p.shape[:-1], w.shape[:-1], weight.shape[:-1])
     except RuntimeError as exc:
