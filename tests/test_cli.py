@@ -143,7 +143,10 @@ def test_bench_quick_json(tmp_path, capsys):
     ):
         assert k in r, k
     assert r["threads"] == 1 and r["speedup"] > 0
-    assert set(r["nnls_per_s"]) == {"cone_nnls_from_frame", "nnls"}
+    from scope_torch import fast
+
+    fast_keys = {"fast.cone_fit"} if fast.enabled() else set()
+    assert set(r["nnls_per_s"]) == {"cone_nnls_from_frame", "nnls"} | fast_keys
     assert set(r["nnls_per_s"]["nnls"]) == {"float32", "float64"}
     assert r["reference"]["solves_per_trial"] == 1 * 10 * 2 * 2 * 20
     agree = r["reference"]["agreement"]
