@@ -500,7 +500,13 @@ def _cone_costs(R: torch.Tensor, p: torch.Tensor, cone: Any, w: torch.Tensor, W:
 
 
 def joint_contact(
-    event: Any, T_poker: torch.Tensor, T_tool: torch.Tensor, mu: float, n_f: int, gap_sigma: float
+    event: Any,
+    T_poker: torch.Tensor,
+    T_tool: torch.Tensor,
+    mu: float,
+    n_f: int,
+    gap_sigma: float,
+    tangency_sigma: float | None = None,
 ) -> dict[str, torch.Tensor]:
     """One contact, from the geometry of a pose pair, explaining both arms' wrenches.
 
@@ -510,9 +516,12 @@ def joint_contact(
     contact at ``c`` must explain the tool arm's wrench (a force in the friction cone about
     the tool's outward normal) and the poker arm's (one about the poker's, the reverse
     normal): ``qp_tool`` and ``qp_poker`` are those fits' whitened residuals (the CPFGrasp QP
-    at one fixed point each). ``L_J = qp_tool + qp_poker + (gap / gap_sigma)^2``.
+    at one fixed point each). ``L_J = qp_tool + qp_poker + (gap / gap_sigma)^2``, plus, with
+    ``tangency_sigma``, ``|n_tool + n_poker|^2 / tangency_sigma^2``: touching surfaces are
+    tangent, their outward normals opposite (``n_poker`` is the normal of the poker's surface
+    sample, so it carries the sampling's resolution).
 
-    Returns ``{"L_J", "gap", "qp_tool", "qp_poker"}``, each ``(*B, Np, Nt)``.
+    Returns ``{"L_J", "gap", "tangency", "qp_tool", "qp_poker"}``, each ``(*B, Np, Nt)``.
     """
     from .nnls import FrictionCone
 
@@ -529,6 +538,10 @@ def joint_contact(
     d, g = tool.sdf(q)
     n = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     c = q - d[..., None] * n  # on the tool's surface
+    # tangency: the poker's outward normal at its point, in the tool frame, against -n
+    n_po = torch.as_tensor(poker.surface_normals).to(dt)[i]
+    n_p = (T_rel[..., :3, :3] @ n_po[..., None])[..., 0]
+    tangency = (n + n_p).square().sum(-1)  # 0 when the normals are opposite; 4 when aligned
     # the tool arm: contact frame (z = the tool's outward normal) and point in its E frame
     Tt = T_tool[..., None, :, :, :]
     R_t = Tt[..., :3, :3] @ geo.rotation_from_z(n)
@@ -541,19 +554,29 @@ def joint_contact(
     r_p = (T_et[..., :3, :3] @ c[..., None])[..., 0] + T_et[..., :3, 3]
     cone = FrictionCone(mu, n_f, dtype=dt, device=T_poker.device)
     b = len(event.batch_shape)
-    out = {"gap": gap}
+    out = {"gap": gap, "tangency": tangency}
     for k, R, r in (("qp_tool", R_t, r_t), ("qp_poker", R_p, r_p)):
         m = getattr(event, "tool" if k == "qp_tool" else "poker")
         w = m.wrench.reshape(*m.wrench.shape[:b], 1, 1, 6)
         W = (1.0 / torch.diagonal(m.wrench_cov, dim1=-2, dim2=-1)).reshape(*w.shape)
         out[k] = _cone_costs(R, r, cone, w.expand(*R.shape[:-2], 6), W.expand(*R.shape[:-2], 6))
     out["L_J"] = out["qp_tool"] + out["qp_poker"] + (gap / gap_sigma).square()
+    if tangency_sigma is not None:
+        out["L_J"] = out["L_J"] + tangency / tangency_sigma**2
     return out
 
 
 def _joint_contact_term(ctx: PairContext) -> torch.Tensor:
     c = ctx.config
-    j = joint_contact(ctx.event, ctx.T_poker, ctx.T_tool, c.mu, c.n_f, c.joint_gap_sigma)
+    j = joint_contact(
+        ctx.event,
+        ctx.T_poker,
+        ctx.T_tool,
+        c.mu,
+        c.n_f,
+        c.joint_gap_sigma,
+        getattr(c, "joint_tangency_sigma", None),
+    )
     ctx.extras["joint_gap"] = j["gap"]
     return j["L_J"]
 

@@ -129,7 +129,8 @@ class ScopeConfig:
             point where the two surfaces meet (the poker's surface point deepest in or nearest
             to the tool, projected onto the tool) must explain both arms' wrenches with one
             friction-cone force each, and the surfaces must touch, ``L_J = QP_tool + QP_poker +
-            (gap / joint_gap_sigma)^2`` (:func:`~scope_torch.losses.joint_contact`).
+            (gap / joint_gap_sigma)^2`` (:func:`~scope_torch.losses.joint_contact`), plus
+            ``|n_tool + n_poker|^2 / joint_tangency_sigma^2`` when that is set (None: off).
         eta_approach: several touches (not in the paper; 0, the default, leaves the score
             as it is): weight of the same free-space term for the stroke of a touch that hit,
             over its poses before the stop (the poker reached the contact through free space),
@@ -159,6 +160,7 @@ class ScopeConfig:
     eta_f: float = 1.0
     eta_joint: float = 0.0
     joint_gap_sigma: float = 0.001
+    joint_tangency_sigma: float | None = None
     eps_pp: float = 48.0
     penetration_threshold: float = 0.0011
     penetration_set: str = "area"
@@ -261,6 +263,9 @@ class ScopeConfig:
         ):
             need(name, num(name, getattr(self, name)) >= 0.0, ">= 0")
         need("joint_gap_sigma", num("joint_gap_sigma", self.joint_gap_sigma) > 0.0, "> 0 (metres)")
+        if self.joint_tangency_sigma is not None:
+            ts = num("joint_tangency_sigma", self.joint_tangency_sigma)
+            need("joint_tangency_sigma", ts > 0.0, "None or > 0")
         need("spread", num("spread", self.spread) < 0.0, "< 0 (likelihood exp(spread * cost))")
         need("qp_scale", num("qp_scale", self.qp_scale) > 0.0, "> 0")
         need("contact_step", num("contact_step", self.contact_step) >= 0.0, ">= 0 (metres)")

@@ -229,6 +229,11 @@ def test_joint_contact_is_near_zero_at_the_truth_and_grows_away_from_it():
     j = losses.joint_contact(ev, Tp, Tt, 0.4, 8, 1e-3)
     assert abs(float(j["gap"])) <= ev.tool.object.sdf_error_bound
     assert float(j["qp_tool"]) < 6.0 and float(j["qp_poker"]) < 6.0
+    # the surfaces are tangent at the truth (normals opposite within the samples' resolution),
+    # and the tangency term adds exactly |n_t + n_p|^2 / sigma^2
+    assert float(j["tangency"]) < 0.1
+    jt = losses.joint_contact(ev, Tp, Tt, 0.4, 8, 1e-3, 0.3)
+    torch.testing.assert_close(jt["L_J"], j["L_J"] + j["tangency"] / 0.09, rtol=1e-12, atol=0)
     steps = torch.tensor(
         [[0.01, 0, 0], [-0.01, 0, 0], [0, 0.01, 0], [0, -0.01, 0], [0, 0, 0.1], [0, 0, -0.1]],
         dtype=torch.float64,
