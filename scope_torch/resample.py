@@ -32,6 +32,8 @@ def low_variance_resample(
     n: int | None = None,
     generator: torch.Generator | None = None,
     u: torch.Tensor | None = None,
+    *,
+    normalized: bool = False,
 ) -> torch.Tensor:
     """Low-variance (systematic) resampling, batched over all leading dimensions.
 
@@ -40,13 +42,18 @@ def low_variance_resample(
         n: number of draws (default N).
         generator: torch.Generator for the single uniform offset per row.
         u: optional ``(...)`` offsets in [0, 1) to use instead of drawing them.
+        normalized: the caller guarantees that ``log_w`` is already normalised along its last
+            axis (``logsumexp == 0`` up to rounding, no NaN or +inf; ``-inf`` entries, weight
+            0, are fine), as :func:`normalize_log_weights` returns it: the normalisation is
+            skipped and the weights are ``exp(log_w)``. Nothing is checked; False (the
+            default) normalises.
 
     Returns:
         ``(..., n)`` int64 indices into the last dimension of ``log_w``. Each index i appears
         ``floor(n w_i)`` or ``ceil(n w_i)`` times, so the expected count is ``n w_i`` (unbiased).
     """
     n = log_w.shape[-1] if n is None else n
-    w = normalize_log_weights(log_w.detach()).exp()
+    w = (log_w.detach() if normalized else normalize_log_weights(log_w.detach())).exp()
     cdf = torch.cumsum(w, -1)
     cdf = cdf / cdf[..., -1:]  # exact 1 at the end despite rounding
     if u is None:

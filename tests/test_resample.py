@@ -43,6 +43,25 @@ def test_resample_keeps_only_positive_weights():
     assert set(idx.unique().tolist()) <= {1, 3}
 
 
+def test_low_variance_resample_of_normalized_log_weights():
+    """``normalized=True`` skips the normalisation: on log-weights that normalize_log_weights
+    returned (-inf entries included) it draws what the default draws, row by row and from the
+    same offsets, in float64 and float32; the default still normalises unnormalised input."""
+    gen = torch.Generator().manual_seed(5)
+    for dt in (torch.float64, torch.float32):
+        raw = 30 * torch.randn(6, 40, 50, dtype=dt, generator=gen)
+        raw[0, :, ::3] = -torch.inf
+        lw = normalize_log_weights(raw)
+        u = torch.rand(6, 40, dtype=dt, generator=gen)
+        want = low_variance_resample(lw, 64, u=u)
+        assert torch.equal(low_variance_resample(lw, 64, u=u, normalized=True), want)
+        assert torch.equal(low_variance_resample(raw, 64, u=u), want)
+        zero = torch.arange(0, 50, 3)  # the -inf entries are never drawn
+        assert not bool(
+            torch.isin(low_variance_resample(lw[0], u=u[0], normalized=True), zero).any()
+        )
+
+
 def test_se2_weighted_mean_circular():
     xzt = torch.tensor([[0.0, 0.0, math.pi - 0.1], [0.02, 0.04, -math.pi + 0.1]], dtype=D)
     m = se2_weighted_mean(xzt, torch.tensor([1.0, 1.0], dtype=D))
