@@ -35,6 +35,7 @@ __all__ = [
     "PAIR_LOSSES",
     "PairContext",
     "PairLoss",
+    "SmoothPairContext",
     "register_pair_loss",
 ]
 
@@ -413,17 +414,76 @@ class PairContext:
     extras: dict[str, torch.Tensor] = field(default_factory=dict)
 
 
+@dataclass
+class SmoothPairContext:
+    """What a pair loss's smooth variant (:attr:`PairLoss.smooth`) sees: ``K`` pose pairs per
+    trial of a batch ``(*B)``, the k-th poker pose paired with the k-th tool pose (not every
+    combination, as in :class:`PairContext`). The gradient refinement
+    (:func:`scope_torch.refine.pair_terms`) builds it and differentiates through it.
+
+    event: the ContactEvent (batch ``(*B)``); T_poker, T_tool ``(*B, K, 4, 4)`` the pairs'
+    ``T_ee_obj``, differentiable w.r.t. the poses being refined; scope_config the ScopeConfig,
+    refine_config the RefineConfig; penetration_points ``(M, 3)`` the poker's points the smooth
+    penetration places in the tool (None: the poker's ``surface_points``); refit: a callable
+    returning the re-fitted contact particles (below), called at most once.
+
+    ``contacts``: ``{"poker", "tool"}``, each a dict of the object's contact particles re-fitted
+    at the pairs' poses (CPFGrasp's measurement model at fixed surface samples; all
+    differentiable): "points_world" ``(*B, K, N, 3)``, "forces_world" ``(*B, K, N, 3)``, "costs"
+    ``(*B, K, N)`` (the cone NNLS residuals), "log_weights" ``(*B, K, N)`` (normalised), and
+    "points_ee", "forces_ee", "forces_contact". ``weights``: ``{"poker", "tool"}`` the particle
+    weights ``exp(log_weights)`` ``(*B, K, N)``. Both are computed on first use, so a term that
+    reads neither (the smooth penetration) costs no NNLS.
+    """
+
+    event: Any
+    T_poker: torch.Tensor
+    T_tool: torch.Tensor
+    scope_config: Any
+    refine_config: Any
+    penetration_points: torch.Tensor | None = None
+    refit: Callable[[], dict[str, dict[str, torch.Tensor]]] | None = field(default=None, repr=False)
+    _contacts: dict[str, dict[str, torch.Tensor]] | None = field(
+        default=None, init=False, repr=False
+    )
+    _weights: dict[str, torch.Tensor] | None = field(default=None, init=False, repr=False)
+
+    @property
+    def contacts(self) -> dict[str, dict[str, torch.Tensor]]:
+        if self._contacts is None:
+            if self.refit is None:
+                raise ValueError("this SmoothPairContext has no contact re-fit (refit=None)")
+            self._contacts = self.refit()
+        return self._contacts
+
+    @property
+    def weights(self) -> dict[str, torch.Tensor]:
+        if self._weights is None:
+            c = self.contacts
+            self._weights = {k: c[k]["log_weights"].exp() for k in c}
+        return self._weights
+
+
 @dataclass(frozen=True)
 class PairLoss:
     """One term of S_OPP: ``name`` (an entry of ``ScopeConfig.losses``), ``symbol`` (tables,
     e.g. "L_C"), ``weight`` (the name of the ScopeConfig field that weighs it, e.g. "eta_c"),
-    ``compute(ctx) -> (*B, Np, Nt)``, and whether it needs the poker's penetration point set."""
+    ``compute(ctx) -> (*B, Np, Nt)``, and whether it needs the poker's penetration point set.
+
+    Optionally a differentiable stand-in for the gradient refinement (:mod:`scope_torch.refine`):
+    ``smooth(ctx: SmoothPairContext) -> (*B, K)``, which makes ``name`` a valid entry of
+    ``RefineConfig.terms``, weighed there by the RefineConfig field ``smooth_weight``; where that
+    is None (no field named, or the field's value is None) by the ScopeConfig's ``weight``. A
+    loss without ``smooth`` is scored by SCOPE and skipped by the refinement.
+    """
 
     name: str
     symbol: str
     weight: str
     compute: Callable[[PairContext], torch.Tensor]
     needs_points: bool = False
+    smooth: Callable[[SmoothPairContext], torch.Tensor] | None = None
+    smooth_weight: str | None = None
 
 
 #: the pair losses in scoring order; :func:`register_pair_loss` adds one
@@ -431,9 +491,19 @@ PAIR_LOSSES: dict[str, PairLoss] = {}
 
 
 def register_pair_loss(loss: PairLoss) -> PairLoss:
-    """Add a pair loss (a new name; its ``weight`` must be a ScopeConfig field)."""
+    """Add a pair loss (a new name; its ``weight`` must be a ScopeConfig field, its
+    ``smooth_weight``, if any, a RefineConfig field)."""
     if not isinstance(loss, PairLoss):
         raise TypeError(f"register_pair_loss needs a PairLoss, got {type(loss).__name__}")
+    if loss.smooth is not None and not callable(loss.smooth):
+        raise TypeError(f"pair loss {loss.name!r}: smooth must be callable or None")
+    if loss.smooth_weight is not None and (
+        loss.smooth is None or not isinstance(loss.smooth_weight, str)
+    ):
+        raise ValueError(
+            f"pair loss {loss.name!r}: smooth_weight must be a RefineConfig field name, and "
+            "only with a smooth variant"
+        )
     if loss.name in PAIR_LOSSES:
         raise ValueError(f"a pair loss {loss.name!r} is already registered")
     PAIR_LOSSES[loss.name] = loss
@@ -475,6 +545,43 @@ def _penetration_term(ctx: PairContext) -> torch.Tensor:
     )
     ctx.extras["n_pp"] = n_pp
     return l_p
+
+
+def _contact_smooth(ctx: SmoothPairContext) -> torch.Tensor:
+    """L_C of the re-fitted particles (m): already differentiable."""
+    c, w = ctx.contacts, ctx.weights
+    return contact_consistency(
+        c["poker"]["points_world"], w["poker"], c["tool"]["points_world"], w["tool"]
+    )
+
+
+def _force_smooth(ctx: SmoothPairContext) -> torch.Tensor:
+    """L_F of the forces re-fitted at the moved particles (N)."""
+    c, w = ctx.contacts, ctx.weights
+    return force_alignment(
+        c["poker"]["forces_world"], w["poker"], c["tool"]["forces_world"], w["tool"]
+    )
+
+
+def _penetration_smooth(ctx: SmoothPairContext) -> torch.Tensor:
+    """The smooth counterpart of N_PP (mm^3): :func:`penetration_smooth` with
+    ``RefineConfig.margin`` of the poker's points carried into the tool frame, each weighted by
+    the poker area it stands for (mesh area / points, mm^2), times depth in mm."""
+    ev = ctx.event
+    nb = len(ev.batch_shape)
+    pts = ctx.penetration_points
+    if pts is None:
+        pts = torch.as_tensor(ev.poker.object.surface_points)
+    pts = pts.to(ctx.T_poker)
+    T_wp, T_wt = (
+        t.reshape(*t.shape[:nb], 1, *t.shape[nb:]) @ T  # (*B, 1, 4, 4) @ (*B, K, 4, 4)
+        for t, T in ((ev.poker.T_world_ee, ctx.T_poker), (ev.tool.T_world_ee, ctx.T_tool))
+    )
+    p = geo.transform_points(geo.invert(T_wt) @ T_wp, pts)  # (*B, K, M, 3)
+    d, _ = ev.tool.object.sdf(p, compute_grad=False)
+    area_mm2 = float(ev.poker.object.mesh.area) * 1e6 / pts.shape[0]
+    areas = torch.full((pts.shape[0],), area_mm2, dtype=d.dtype, device=d.device)
+    return 1e3 * penetration_smooth(d, ctx.refine_config.margin, areas)  # mm^3
 
 
 def surface_clusters(obj: Any, dtype: torch.dtype) -> PointClusters:
@@ -581,9 +688,25 @@ def _joint_contact_term(ctx: PairContext) -> torch.Tensor:
     return j["L_J"]
 
 
-register_pair_loss(PairLoss("penetration", "L_P", "eta_p", _penetration_term, needs_points=True))
-register_pair_loss(PairLoss("contact", "L_C", "eta_c", _contact_term))
-register_pair_loss(PairLoss("force", "L_F", "eta_f", _force_term))
+register_pair_loss(
+    PairLoss(
+        "penetration",
+        "L_P",
+        "eta_p",
+        _penetration_term,
+        needs_points=True,
+        smooth=_penetration_smooth,
+        smooth_weight="eta_pen",
+    )
+)
+register_pair_loss(
+    PairLoss(
+        "contact", "L_C", "eta_c", _contact_term, smooth=_contact_smooth, smooth_weight="eta_c"
+    )
+)
+register_pair_loss(
+    PairLoss("force", "L_F", "eta_f", _force_term, smooth=_force_smooth, smooth_weight="eta_f")
+)
 register_pair_loss(PairLoss("joint_contact", "L_J", "eta_joint", _joint_contact_term))
 
 #: the paper's three losses, in its order (ScopeConfig.losses' default)

@@ -3,7 +3,10 @@
 After an iteration has picked its best ``N_opp`` pose pairs (and before they are resampled), the
 ``top_k`` best of them take a few gradient steps on their SE(2) parameters ``[x, z, theta]_E``
 (both objects of the pair at once, batched over pairs and trials). The objective is a smooth
-stand-in for ``S_OPP`` in which everything moves with the poses:
+stand-in for ``S_OPP`` in which everything moves with the poses: the smooth variants of the
+pair losses (:attr:`scope_torch.losses.PairLoss.smooth`, registered with the losses in
+:data:`~scope_torch.losses.PAIR_LOSSES`; a loss without one is skipped), refinement's own CPF
+evidence and the grasp penalty. The paper's three losses' smooth variants:
 
 * **penetration**: ``penetration_smooth`` (a hinge on the tool's signed distance) of the
   poker's surface points carried into the tool frame, weighted by the poker area each stands
@@ -60,13 +63,7 @@ import torch
 from . import geometry as geo
 from .cpf import ContactBelief, measurement_weight, shared_cone_edges
 from .grasp import finger_centres, grasp_valid
-from .losses import (
-    PAIR_LOSSES,
-    contact_consistency,
-    force_alignment,
-    penetration_smooth,
-    point_clusters,
-)
+from .losses import PAIR_LOSSES, SmoothPairContext, point_clusters
 from .nnls import cone_nnls_from_frame
 from .resample import normalize_log_weights
 
@@ -75,6 +72,8 @@ __all__ = [
     "RefineResult",
     "PairContacts",
     "REFINE_TERMS",
+    "DEFAULT_TERMS",
+    "refine_terms",
     "pair_terms",
     "pair_objective",
     "refine_pairs",
@@ -83,14 +82,24 @@ __all__ = [
 ]
 
 OBJECTS = ("poker", "tool")
-#: the objective's terms: smooth stand-ins of the pair losses of the same names in
-#: :data:`~scope_torch.losses.PAIR_LOSSES` (computed in :func:`pair_terms`: the registry's
-#: ``PairLoss`` has no field for a differentiable variant), and the CPF evidence "cpf" (no pair
-#: loss)
-REFINE_TERMS = ("penetration", "contact", "force", "cpf")
-#: the RefineConfig field that weighs each term; where it is None, the pair loss's own
-#: ScopeConfig weight (``PAIR_LOSSES[name].weight``: eta_c, eta_f)
-_TERM_WEIGHTS = {"penetration": "eta_pen", "contact": "eta_c", "force": "eta_f", "cpf": "eta_cpf"}
+#: the objective's own terms (no pair loss) and the RefineConfig field that weighs each: the CPF
+#: evidence. A pair loss's smooth variant is weighed by its ``PairLoss.smooth_weight``
+_OWN_TERMS = {"cpf": "eta_cpf"}
+#: RefineConfig.terms' default: the paper's three losses' smooth variants and the CPF evidence;
+#: fixed, so that registering a pair loss (smooth or not) changes no default result
+DEFAULT_TERMS = ("penetration", "contact", "force", "cpf")
+
+
+def refine_terms() -> tuple[str, ...]:
+    """The terms ``RefineConfig.terms`` may name: every pair loss now registered with a smooth
+    variant (:data:`~scope_torch.losses.PAIR_LOSSES` order), then the CPF evidence "cpf"."""
+    smooth = tuple(name for name, loss in PAIR_LOSSES.items() if loss.smooth is not None)
+    return smooth + tuple(_OWN_TERMS)
+
+
+#: the objective's terms at import: the smooth variants of the registered pair losses of the
+#: same names and the CPF evidence "cpf" (:func:`refine_terms` is the live list)
+REFINE_TERMS = refine_terms()
 
 
 @dataclass
@@ -114,7 +123,11 @@ class RefineConfig:
         when: "last" (only the last iteration, before its resampling: the estimate is the
             refined pairs' weighted mean) or "every" (every iteration: the filter continues
             from the refined poses).
-        terms: subset of ("penetration", "contact", "force", "cpf") in the objective.
+        terms: the terms of the objective: pair losses with a smooth variant
+            (:func:`refine_terms`; a registered loss without one, such as "joint_contact", is
+            refused) and "cpf"; default :data:`DEFAULT_TERMS`, ("penetration", "contact",
+            "force", "cpf"). A pair loss's term is weighed by the RefineConfig field its
+            ``PairLoss.smooth_weight`` names, or where that is None by its ScopeConfig weight.
         margin: hinge margin of the smooth penetration (m): points within ``margin`` of the
             tool's surface already count.
         eta_pen: weight of the smooth penetration, per mm^3 (mm^2 of poker surface x mm of
@@ -159,7 +172,7 @@ class RefineConfig:
     lr: float = 0.9
     top_k: int | None = None
     when: str = "every"
-    terms: tuple[str, ...] = REFINE_TERMS
+    terms: tuple[str, ...] = DEFAULT_TERMS
     margin: float = 0.0
     eta_pen: float = 1.3738e-3
     eta_c: float | None = None
@@ -196,11 +209,26 @@ class RefineConfig:
         if isinstance(self.terms, str):
             self.terms = (self.terms,)
         self.terms = tuple(self.terms)
-        bad = [t for t in self.terms if t not in REFINE_TERMS]
+        avail = refine_terms()
+        rough = [t for t in self.terms if t in PAIR_LOSSES and t not in avail]
+        if rough:
+            raise ValueError(
+                f"RefineConfig.terms: the pair loss(es) {rough} have no smooth variant "
+                f"(PairLoss.smooth), so the refinement cannot use them; terms must be a "
+                f"non-empty subset of {avail}"
+            )
+        bad = [t for t in self.terms if t not in avail]
         if bad or not self.terms:
             raise ValueError(
-                f"RefineConfig.terms must be a non-empty subset of {REFINE_TERMS}, got {self.terms}"
+                f"RefineConfig.terms must be a non-empty subset of {avail}, got {self.terms}"
             )
+        for t in self.terms:
+            field = PAIR_LOSSES[t].smooth_weight if t in PAIR_LOSSES else _OWN_TERMS[t]
+            if field is not None and not hasattr(self, field):
+                raise ValueError(
+                    f"RefineConfig.terms: {t!r} is weighed by RefineConfig.{field}, which "
+                    f"{type(self).__name__} lacks (add that field to a RefineConfig subclass)"
+                )
         if isinstance(self.objects, str):
             self.objects = (self.objects,)
         self.objects = tuple(self.objects)
@@ -361,19 +389,26 @@ def pair_terms(
 ) -> dict[str, Any]:
     """The refinement objective's terms for pose pairs ``xzt[k] (*B, K, 3)``, unweighted.
 
-    Returns a dict of ``(*B, K)`` tensors: "penetration" (smooth, mm^3), "contact" (L_C, m),
-    "force" (L_F, N), "cpf" (soft-min of QP / 2 over particles, summed over both objects),
-    "grasp" (pad-centre violation, m^2), differentiable w.r.t. ``xzt``; with ``with_beliefs``
-    also "beliefs": the re-fitted contact beliefs as ContactBelief per object. ``which``
-    (default: all) limits the terms computed.
+    Returns a dict of ``(*B, K)`` tensors: the smooth variant of every registered pair loss that
+    has one (``PairLoss.smooth`` of a :class:`~scope_torch.losses.SmoothPairContext`; the
+    paper's: "penetration" (mm^3), "contact" (L_C, m), "force" (L_F, N)), "cpf" (soft-min of
+    QP / 2 over particles, summed over both objects), "grasp" (pad-centre violation, m^2),
+    differentiable w.r.t. ``xzt``; with ``with_beliefs`` also "beliefs": the re-fitted contact
+    beliefs as ContactBelief per object. ``which`` (default: all, :func:`refine_terms` and
+    "grasp") limits the terms computed.
     """
     rc = refine_config or RefineConfig()
     sc = scope_config
     nb = len(event.batch_shape)
-    want = set(REFINE_TERMS + ("grasp",) if which is None else which)
-    need_fit = with_beliefs or bool(want & {"contact", "force", "cpf"})
+    avail = refine_terms()
+    want = set(avail + ("grasp",) if which is None else which)
+    unknown = want - set(avail) - {"grasp"}
+    if unknown:
+        raise ValueError(
+            f"pair_terms: no refinement term {sorted(unknown)}; known: {avail + ('grasp',)}"
+        )
     out: dict[str, Any] = {}
-    fits, T_eo = {}, {}
+    T_eo = {}
     for k in OBJECTS:
         m = getattr(event, k)
         v = xzt[k]
@@ -386,35 +421,27 @@ def pair_terms(
             raise ValueError(f"xzt[{k!r}] contains NaN or inf")
         nominal = torch.as_tensor(m.object.T_ee_obj_nominal).to(v)
         T_eo[k] = geo.se2_to_matrix(v) @ nominal
-        if need_fit:
-            fits[k] = _refit(m, T_eo[k], contacts.points_obj[k], contacts.frames_obj[k], sc, nb)
-    if need_fit:
-        wp, wt = fits["poker"]["log_weights"].exp(), fits["tool"]["log_weights"].exp()
-    if "contact" in want:
-        out["contact"] = contact_consistency(
-            fits["poker"]["points_world"], wp, fits["tool"]["points_world"], wt
-        )
-    if "force" in want:
-        out["force"] = force_alignment(
-            fits["poker"]["forces_world"], wp, fits["tool"]["forces_world"], wt
-        )
+
+    def refit() -> dict[str, dict[str, torch.Tensor]]:
+        return {
+            k: _refit(
+                getattr(event, k), T_eo[k], contacts.points_obj[k], contacts.frames_obj[k], sc, nb
+            )
+            for k in OBJECTS
+        }
+
+    ctx = SmoothPairContext(event, T_eo["poker"], T_eo["tool"], sc, rc, pen_points, refit)
+    # the CPF evidence and the beliefs need the re-fit anyway: done once, before the terms
+    fits = ctx.contacts if with_beliefs or "cpf" in want else None
+    for name, loss in PAIR_LOSSES.items():
+        if name in want and loss.smooth is not None:
+            out[name] = loss.smooth(ctx)
     if "cpf" in want:
         cpf = 0.0
         for k in OBJECTS:
             q = 0.5 * fits[k]["costs"]
             cpf = cpf - torch.logsumexp(-q, -1) + math.log(q.shape[-1])
         out["cpf"] = cpf
-    if "penetration" in want:
-        if pen_points is None:
-            pen_points = torch.as_tensor(event.poker.object.surface_points)
-        pen_points = pen_points.to(xzt["poker"])
-        T_wp = _batch_view(event.poker.T_world_ee, nb, 1) @ T_eo["poker"]
-        T_wt = _batch_view(event.tool.T_world_ee, nb, 1) @ T_eo["tool"]
-        pts = geo.transform_points(geo.invert(T_wt) @ T_wp, pen_points)  # (*B, K, M, 3)
-        d, _ = event.tool.object.sdf(pts, compute_grad=False)
-        area_mm2 = float(event.poker.object.mesh.area) * 1e6 / pen_points.shape[0]
-        areas = torch.full((pen_points.shape[0],), area_mm2, dtype=d.dtype, device=d.device)
-        out["penetration"] = 1e3 * penetration_smooth(d, rc.margin, areas)  # mm^3
     if "grasp" in want:
         out["grasp"] = sum(
             _grasp_violation(getattr(event, k), T_eo[k], sc.grasp_tol, nb) for k in OBJECTS
@@ -432,10 +459,24 @@ def pair_terms(
 
 
 def _weights(rc: RefineConfig, sc: Any) -> dict[str, float]:
+    """Each enabled term's weight, in ``rc.terms`` order: the RefineConfig field of the term
+    (``PairLoss.smooth_weight`` of a pair loss; eta_cpf), where that is None the pair loss's
+    ScopeConfig weight (``PairLoss.weight``)."""
     out = {}
     for t in rc.terms:
-        w = getattr(rc, _TERM_WEIGHTS[t])
-        out[t] = float(getattr(sc, PAIR_LOSSES[t].weight) if w is None else w)
+        if t in _OWN_TERMS:
+            out[t] = float(getattr(rc, _OWN_TERMS[t]))
+            continue
+        loss = PAIR_LOSSES[t]
+        w = None if loss.smooth_weight is None else getattr(rc, loss.smooth_weight)
+        if w is None:
+            if not hasattr(sc, loss.weight):
+                raise ValueError(
+                    f"refinement term {t!r} is weighed by ScopeConfig.{loss.weight} (no "
+                    f"RefineConfig weight), which {type(sc).__name__} lacks"
+                )
+            w = getattr(sc, loss.weight)
+        out[t] = float(w)
     return out
 
 
