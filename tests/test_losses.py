@@ -183,3 +183,20 @@ def test_joint_contact_is_near_zero_at_the_truth_and_grows_away_from_it():
     with fast.use_fast(False):
         eager = losses.joint_contact(ev, Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]
     torch.testing.assert_close(eager, away_t, rtol=1e-9, atol=1e-9)
+
+
+def test_register_pair_loss_checks_the_smooth_variant():
+    """A smooth variant must be callable, and a RefineConfig weight comes only with one; the
+    paper's three losses have smooth variants weighed by eta_pen, eta_c, eta_f."""
+
+    def zero(ctx):
+        return torch.zeros(())
+
+    with pytest.raises(TypeError, match="callable"):
+        losses.register_pair_loss(losses.PairLoss("bad", "L_b", "eta_c", zero, smooth=1.0))
+    with pytest.raises(ValueError, match="only with a smooth variant"):
+        losses.register_pair_loss(losses.PairLoss("bad", "L_b", "eta_c", zero, smooth_weight="x"))
+    assert "bad" not in losses.PAIR_LOSSES
+    got = {n: (lo.smooth is not None, lo.smooth_weight) for n, lo in losses.PAIR_LOSSES.items()}
+    assert got["penetration"] == (True, "eta_pen")
+    assert got["contact"] == (True, "eta_c") and got["force"] == (True, "eta_f")

@@ -1,6 +1,7 @@
 """Gradient refinement: finite-difference checks of every term, never-worse acceptance, the
 SCOPE hook (off by default, a no-op with zero steps), batching, evaluation, bad inputs."""
 
+import dataclasses
 import math
 
 import pytest
@@ -8,8 +9,10 @@ import torch
 
 from scope_torch import geometry as geo
 from scope_torch import sim
-from scope_torch.losses import point_clusters
+from scope_torch.losses import PAIR_LOSSES, PairLoss, point_clusters, register_pair_loss
 from scope_torch.refine import (
+    DEFAULT_TERMS,
+    REFINE_TERMS,
     PairContacts,
     RefineConfig,
     _box_chord,
@@ -20,6 +23,7 @@ from scope_torch.refine import (
     pair_terms,
     refine_kept,
     refine_pairs,
+    refine_terms,
 )
 from scope_torch.scope import Scope, ScopeConfig
 
@@ -343,8 +347,6 @@ def test_family_anchor_moves_only_the_tools_contact(events, base_result):
     """``family_anchor = a`` is the plain family (``a = 0``) of a tool whose contact particles
     all sit ``a`` of the way to the poker's weighted contact point (both objects' means and the
     family volumes)."""
-    import dataclasses
-
     res = base_result
     cfg = res.config
     xzt = {k: res.poses[k].xzt for k in ("poker", "tool")}
@@ -438,3 +440,133 @@ def test_terms_are_the_pair_losses_of_the_registry_and_their_weights(events):
         want = rc.grasp_weight * t["grasp"] + rc.eta_pen * t["penetration"]
         want = want + w[0] * t["contact"] + w[1] * t["force"] + rc.eta_cpf * t["cpf"]
         torch.testing.assert_close(J, want, rtol=1e-12, atol=0.0)
+
+
+# ------------------------------------------------------------- pair losses with smooth variants
+def _pair_cost(ctx):
+    """A pair loss for SCOPE (every (i, j) pair): both beliefs' weighted NNLS costs."""
+    cp = (ctx.belief_poker.weights * ctx.belief_poker.costs).sum(-1)
+    ct = (ctx.belief_tool.weights * ctx.belief_tool.costs).sum(-1)
+    return cp[..., :, None] + ct[..., None, :]
+
+
+def _pair_cost_smooth(ctx):
+    """Its smooth variant for the refinement (K pairs): the same of the re-fitted particles."""
+    return sum((ctx.weights[k] * ctx.contacts[k]["costs"]).sum(-1) for k in ("poker", "tool"))
+
+
+@dataclasses.dataclass
+class _CostScopeConfig(ScopeConfig):
+    eta_cost: float = 0.01
+
+
+@dataclasses.dataclass
+class _CostRefineConfig(RefineConfig):
+    eta_cost_refine: float | None = None  # None: the ScopeConfig's eta_cost
+
+
+@pytest.fixture
+def pair_cost_loss():
+    """The pair loss "pair_cost" with a smooth variant, registered for one test only."""
+    loss = register_pair_loss(
+        PairLoss(
+            "pair_cost",
+            "L_Q",
+            "eta_cost",
+            _pair_cost,
+            smooth=_pair_cost_smooth,
+            smooth_weight="eta_cost_refine",
+        )
+    )
+    try:
+        yield loss
+    finally:
+        PAIR_LOSSES.pop("pair_cost", None)
+    assert "pair_cost" not in PAIR_LOSSES
+
+
+def test_a_registered_smooth_loss_enters_the_score_and_the_refinement(events, pair_cost_loss):
+    """One registration puts a loss into SCOPE's pair score and, through its smooth variant,
+    into the refinement's objective: that objective changes by exactly its weight times the
+    smooth value (the RefineConfig field ``smooth_weight`` names, else the ScopeConfig's
+    weight), and at SCOPE's kept pairs the smooth value is SCOPE's own value of the loss."""
+    assert "pair_cost" in refine_terms() and "pair_cost" not in REFINE_TERMS
+    assert RefineConfig().terms == DEFAULT_TERMS  # the default is not the registry's
+    with pytest.raises(ValueError, match="eta_cost_refine"):  # no such RefineConfig field
+        RefineConfig(terms=("contact", "pair_cost"))
+    # SCOPE: S_OPP with the new term, recorded per kept pair
+    cfg = _CostScopeConfig(losses=("penetration", "contact", "force", "pair_cost"), **SMALL)
+    res = Scope(cfg).run_batch(events, seed=0)
+    h = res.history[-1]
+    want = cfg.eta_p * h["penetration"] + cfg.eta_c * h["contact"] + cfg.eta_f * h["force"]
+    assert torch.equal(h["score"], want + cfg.eta_cost * h["pair_cost"])
+    assert bool((h["pair_cost"] > 0).all())
+    xzt = {k: res.poses[k].xzt for k in ("poker", "tool")}
+    at_kept = pair_terms(events, xzt, PairContacts.from_beliefs(events, res.contacts), cfg)
+    torch.testing.assert_close(at_kept["pair_cost"], h["pair_cost"], rtol=1e-10, atol=0)
+    # refinement: J changes by exactly w * the smooth value, which reads the re-fit
+    K = 2
+    contacts = _contacts(events, K)
+    x0 = _pairs_near_truth(events, K, seed=3)
+    J0, t0 = pair_objective(events, x0, contacts, cfg, _CostRefineConfig(terms=FULL))
+    assert "pair_cost" not in t0
+    for rc, w in (
+        (_CostRefineConfig(terms=(*FULL, "pair_cost")), cfg.eta_cost),
+        (_CostRefineConfig(terms=(*FULL, "pair_cost"), eta_cost_refine=2.0), 2.0),
+    ):
+        J, t = pair_objective(events, x0, contacts, cfg, rc, with_beliefs=True)
+        assert all(torch.equal(t[n], t0[n]) for n in t0)
+        assert torch.equal(J, J0 + w * t["pair_cost"])
+        bel = t["beliefs"]
+        assert torch.equal(
+            t["pair_cost"], sum((bel[k].weights * bel[k].costs).sum(-1) for k in bel)
+        )
+    # it steers the refinement (differentiable), which never makes its own objective worse
+    rc = _CostRefineConfig(terms=(*FULL, "pair_cost"), eta_cost_refine=1.0, steps=3)
+    r = refine_pairs(events, xzt, PairContacts.from_beliefs(events, res.contacts), cfg, rc)
+    r0 = refine_pairs(
+        events,
+        xzt,
+        PairContacts.from_beliefs(events, res.contacts),
+        cfg,
+        dataclasses.replace(rc, terms=FULL),
+    )
+    assert bool((r.score_after <= r.score_before).all()) and bool(r.improved.any())
+    assert not torch.equal(r.xzt["tool"], r0.xzt["tool"])
+    assert torch.equal(r.terms_before["pair_cost"], at_kept["pair_cost"])
+
+
+def test_a_pair_loss_without_smooth_variant_is_skipped_by_the_refinement(events):
+    """A pair loss without a smooth variant (the registered "joint_contact", or a new one) is
+    no refinement term: naming it in RefineConfig.terms is refused, and registering one changes
+    neither the terms pair_terms computes nor any objective."""
+    assert PAIR_LOSSES["joint_contact"].smooth is None
+    assert "joint_contact" not in refine_terms()
+    assert DEFAULT_TERMS == ("penetration", "contact", "force", "cpf") == RefineConfig().terms
+    assert REFINE_TERMS == refine_terms() == DEFAULT_TERMS
+    with pytest.raises(ValueError, match="'joint_contact'.*no smooth variant"):
+        RefineConfig(terms=("contact", "joint_contact"))
+    K = 2
+    contacts = _contacts(events, K)
+    x0 = _pairs_near_truth(events, K, seed=4)
+    cfg = ScopeConfig(**SMALL)
+    J0, t0 = pair_objective(events, x0, contacts, cfg)
+    all0 = pair_terms(events, x0, contacts, cfg)
+
+    def ones(ctx):
+        return torch.ones(ctx.T_poker.shape[:-2] + ctx.T_tool.shape[-3:-2], dtype=D)
+
+    register_pair_loss(PairLoss("rough", "L_R", "eta_c", ones))
+    try:
+        assert refine_terms() == DEFAULT_TERMS
+        with pytest.raises(ValueError, match="'rough'.*no smooth variant"):
+            RefineConfig(terms=("rough",))
+        with pytest.raises(ValueError, match="no refinement term"):
+            pair_terms(events, x0, contacts, cfg, which=("rough",))
+        J1, t1 = pair_objective(events, x0, contacts, cfg)
+        assert torch.equal(J1, J0) and t1.keys() == t0.keys()
+        all1 = pair_terms(events, x0, contacts, cfg)
+        assert all1.keys() == all0.keys()
+        assert all(torch.equal(all1[n], all0[n]) for n in all0)
+    finally:
+        PAIR_LOSSES.pop("rough", None)
