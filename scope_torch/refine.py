@@ -3,10 +3,10 @@
 After an iteration has picked its best ``N_opp`` pose pairs (and before they are resampled), the
 ``top_k`` best of them take a few gradient steps on their SE(2) parameters ``[x, z, theta]_E``
 (both objects of the pair at once, batched over pairs and trials). The objective is a smooth
-stand-in for ``S_OPP`` in which everything moves with the poses: the smooth variants of the
-pair losses (:attr:`scope_torch.losses.PairLoss.smooth`, registered with the losses in
-:data:`~scope_torch.losses.PAIR_LOSSES`; a loss without one is skipped), refinement's own CPF
-evidence and the grasp penalty. The paper's three losses' smooth variants:
+stand-in for ``S_OPP`` in which everything moves with the poses, made of the smooth variants
+of the pair losses (``PairLoss.smooth``, registered with each loss in
+:data:`~scope_torch.losses.PAIR_LOSSES`; a loss without one is skipped; the paper's three are
+the first three below) and two terms of its own (the CPF evidence and the grasp penalty):
 
 * **penetration**: ``penetration_smooth`` (a hinge on the tool's signed distance) of the
   poker's surface points carried into the tool frame, weighted by the poker area each stands
