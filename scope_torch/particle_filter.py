@@ -187,7 +187,7 @@ class ContactParticleFilter:
         return FilterResult(idx, log_w, cost, extras, history)
 
     def _resample(self, idx: torch.Tensor, log_w: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        pick = low_variance_resample(log_w, n=self.n_particles, u=u)
+        pick = low_variance_resample(log_w, n=self.n_particles, u=u, normalized=True)
         return torch.gather(idx, -1, pick)
 
 

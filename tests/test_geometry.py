@@ -165,3 +165,12 @@ def test_shape_errors():
     bad[0, 0] = 2.0
     with pytest.raises(ValueError, match="not a rigid transform"):
         g.check_transform(bad)
+
+
+def test_se2_weighted_mean_circular():
+    xzt = torch.tensor([[0.0, 0.0, math.pi - 0.1], [0.02, 0.04, -math.pi + 0.1]], dtype=D)
+    m = g.se2_weighted_mean(xzt, torch.tensor([1.0, 1.0], dtype=D))
+    assert m[:2].tolist() == pytest.approx([0.01, 0.02])
+    assert abs(abs(float(m[2])) - math.pi) < 1e-12  # wraps through pi, not 0
+    m = g.se2_weighted_mean(xzt[:, [0, 1, 2]] * torch.tensor([1, 1, 0.0]), torch.tensor([3.0, 1.0]))
+    assert m[:2].tolist() == pytest.approx([0.005, 0.01])

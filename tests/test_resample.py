@@ -3,11 +3,9 @@ particle set."""
 
 import math
 
-import pytest
 import torch
 
 from scope_torch.resample import low_variance_resample, normalize_log_weights
-from scope_torch.scope import se2_weighted_mean
 
 D = torch.float64
 
@@ -60,12 +58,3 @@ def test_low_variance_resample_of_normalized_log_weights():
         assert not bool(
             torch.isin(low_variance_resample(lw[0], u=u[0], normalized=True), zero).any()
         )
-
-
-def test_se2_weighted_mean_circular():
-    xzt = torch.tensor([[0.0, 0.0, math.pi - 0.1], [0.02, 0.04, -math.pi + 0.1]], dtype=D)
-    m = se2_weighted_mean(xzt, torch.tensor([1.0, 1.0], dtype=D))
-    assert m[:2].tolist() == pytest.approx([0.01, 0.02])
-    assert abs(abs(float(m[2])) - math.pi) < 1e-12  # wraps through pi, not 0
-    m = se2_weighted_mean(xzt[:, [0, 1, 2]] * torch.tensor([1, 1, 0.0]), torch.tensor([3.0, 1.0]))
-    assert m[:2].tolist() == pytest.approx([0.005, 0.01])
