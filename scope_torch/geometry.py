@@ -141,8 +141,12 @@ def se2_to_matrix(xzt: torch.Tensor) -> torch.Tensor:
     """
     _check_last(xzt, (3,), "xzt")
     x, z, t = xzt.unbind(-1)
-    p = torch.stack((x, torch.zeros_like(x), z), -1)
-    return make_transform(rot_y(t), p)
+    c, s = torch.cos(t), torch.sin(t)
+    o, i = torch.zeros_like(t), torch.ones_like(t)
+    # the 16 entries in one stack (the same values as make_transform(rot_y(t), (x, 0, z)), in
+    # a third of the ops: this runs for every pose particle of every SCOPE iteration)
+    rows = (c, o, s, x, o, i, o, o, -s, o, c, z, o, o, o, i)
+    return torch.stack(rows, -1).unflatten(-1, (4, 4))
 
 
 def matrix_to_se2(T: torch.Tensor) -> torch.Tensor:
