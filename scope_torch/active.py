@@ -54,7 +54,7 @@ __all__ = [
     "touch_scores",
 ]
 
-POLICIES = ("info_gain", "info_gain_gauss", "random")
+POLICIES = ("info_gain", "info_gain_gauss", "info_gain_hit", "random")
 
 
 @dataclass
@@ -269,9 +269,11 @@ def touch_scores(
 ) -> torch.Tensor:
     """``(..., K)`` each candidate's score under ``policy`` (higher is better): the expected
     information (nats) for ``"info_gain"``/``"info_gain_gauss"``, uniform noise for
-    ``"random"``. ``force``: the expected push magnitude (N) that the unit-force wrenches are
-    compared with the sensor noise at. A batched result (trials ``B``) takes candidates with
-    the same leading ``B`` and scores every trial's candidates in one pass."""
+    ``"random"``; ``"info_gain_hit"`` counts only the hit's wrench information ``p_c *
+    I_c^hit`` (not the hit/miss split), which prices a likely miss. ``force``: the expected
+    push magnitude (N) that the unit-force wrenches are compared with the sensor noise at. A
+    batched result (trials ``B``) takes candidates with the same leading ``B`` and scores every
+    trial's candidates in one pass."""
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
     if not force > 0:
@@ -290,7 +292,7 @@ def touch_scores(
     v = w * hit
     v = torch.where(p[..., None] > 0, v / p[..., None].clamp_min(1e-300), torch.zeros_like(v))
     R = _noise(result, force).to(pr.wrench)[..., None, :, :]  # (*B, 1, 12, 12)
-    if policy == "info_gain":
+    if policy in ("info_gain", "info_gain_hit"):
         i_hit = _mixture_information(pr.wrench, v, R, int(n_samples), gen)
     else:
         mean = (v[..., None] * pr.wrench).sum(-2, keepdim=True)
@@ -300,6 +302,8 @@ def touch_scores(
         M = Li @ cov @ Li.transpose(-1, -2)
         eye = torch.eye(M.shape[-1], dtype=M.dtype, device=M.device)
         i_hit = 0.5 * torch.linalg.slogdet(eye + M)[1]
+    if policy == "info_gain_hit":  # only the wrench's information: a likely miss is priced
+        return p * i_hit
     return _binary_entropy(p) + p * i_hit
 
 

@@ -178,3 +178,38 @@ def _pose_of_trial(p, b):
     from scope_torch.scope import PoseBelief
 
     return PoseBelief(p.xzt[b], p.T_ee_obj[b], p.log_weights[b])
+
+
+def test_info_gain_hit_prices_a_likely_miss():
+    """policy "info_gain_hit" scores p_c * I_c^hit: on a constructed prediction, a candidate
+    that hits under half the pairs with identical wrenches earns info_gain's log 2 (the split)
+    but nothing here, while one that hits under every pair with separated wrenches earns the
+    same wrench information under both policies (its split is certain)."""
+    from types import SimpleNamespace
+
+    from scope_torch.active import TouchPrediction, touch_scores
+    from scope_torch.scope import PoseBelief, ScopeConfig
+
+    n = 2
+    hit = torch.tensor([[True, False], [True, True]])
+    wrench = torch.zeros(2, n, 12, dtype=D)
+    wrench[1, 1, 0] = 50.0  # far apart against the noise: ~log 2 nats of wrench information
+    pred = TouchPrediction(hit, wrench, torch.full((n,), 0.5, dtype=D))
+    cov = torch.eye(6, dtype=D) * 0.01
+    arm = SimpleNamespace(wrench_cov=cov)
+    ev = SimpleNamespace(tool=arm, poker=arm, batch_shape=())
+    x = torch.zeros(n, 3, dtype=D)
+    poses = {k: PoseBelief(x, torch.eye(4, dtype=D).expand(n, 4, 4), x[:, 0]) for k in "ab"}
+    res = SimpleNamespace(events=[ev], poses=poses, config=ScopeConfig())
+    eye = torch.eye(4, dtype=D)
+    cands = SimpleNamespace(
+        T_world_ee_path=eye.expand(2, 3, 4, 4),
+        T_world_ee_tool=eye,
+        direction_ee=torch.zeros(2, 3, dtype=D),
+    )
+    full = touch_scores(res, cands, policy="info_gain", seed=0, prediction=pred)
+    hits = touch_scores(res, cands, policy="info_gain_hit", seed=0, prediction=pred)
+    assert float(full[0]) == pytest.approx(math.log(2), abs=1e-9)
+    assert float(hits[0]) == pytest.approx(0.0, abs=1e-9)
+    assert float(hits[1]) == pytest.approx(float(full[1]), abs=1e-12)
+    assert float(hits[1]) > 0.5
