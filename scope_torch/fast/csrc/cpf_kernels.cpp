@@ -421,6 +421,27 @@ struct Grid {
   }
 };
 
+template <typename T>
+Grid<T> make_grid(const torch::Tensor& grid, const torch::Tensor& glo, const torch::Tensor& ghi,
+                  const torch::Tensor& gtop, const std::vector<int64_t>& strides, double inv_h) {
+  Grid<T> g;
+  g.values = grid.data_ptr<float>();
+  for (int a = 0; a < 3; ++a) {
+    g.lo[a] = glo.data_ptr<T>()[a];
+    g.hi[a] = ghi.data_ptr<T>()[a];
+    g.top[a] = gtop.data_ptr<T>()[a];
+    g.strides[a] = strides[a];
+  }
+  g.inv_h = T(inv_h);
+  return g;
+}
+
+// Row a of a row-major rigid transform M (4, 4) applied to x: (R x)_a + t_a.
+template <typename T>
+inline T apply_row(const T* M, const T* x, int a) {
+  return (x[0] * M[4 * a] + x[1] * M[4 * a + 1] + x[2] * M[4 * a + 2]) + M[4 * a + 3];
+}
+
 // Per placement T_rel (S, 4, 4): the summed weights of the points whose SDF is below
 // `threshold`, visiting only the clusters whose bounding sphere comes near the padded box
 // [blo, bhi] and only their points inside it (losses.PointClusters.area_below).
@@ -434,15 +455,7 @@ torch::Tensor area_below(torch::Tensor T_rel, torch::Tensor pts, torch::Tensor w
   torch::Tensor out = torch::zeros({S}, T_rel.options());
   AT_DISPATCH_FLOATING_TYPES(T_rel.scalar_type(), "area_below", [&] {
     using T = scalar_t;
-    Grid<T> g;
-    g.values = grid.data_ptr<float>();
-    for (int a = 0; a < 3; ++a) {
-      g.lo[a] = glo.data_ptr<T>()[a];
-      g.hi[a] = ghi.data_ptr<T>()[a];
-      g.top[a] = gtop.data_ptr<T>()[a];
-      g.strides[a] = strides[a];
-    }
-    g.inv_h = T(inv_h);
+    const Grid<T> g = make_grid<T>(grid, glo, ghi, gtop, strides, inv_h);
     const T* Tr = T_rel.data_ptr<T>();
     const T* X = pts.data_ptr<T>();
     const T* wt = weights.data_ptr<T>();
@@ -465,7 +478,7 @@ torch::Tensor area_below(torch::Tensor T_rel, torch::Tensor pts, torch::Tensor w
           const T* x = cen + 3 * c;
           T gap2 = 0;
           for (int a = 0; a < 3; ++a) {
-            const T y = (x[0] * M[4 * a] + x[1] * M[4 * a + 1] + x[2] * M[4 * a + 2]) + M[4 * a + 3];
+            const T y = apply_row(M, x, a);
             const T gp = std::max(lo[a] - y, T(0)) + std::max(y - hi[a], T(0));
             gap2 += gp * gp;
           }
@@ -477,7 +490,7 @@ torch::Tensor area_below(torch::Tensor T_rel, torch::Tensor pts, torch::Tensor w
             T y[3];
             T room = std::numeric_limits<T>::infinity();
             for (int a = 0; a < 3; ++a) {
-              y[a] = (x[0] * M[4 * a] + x[1] * M[4 * a + 1] + x[2] * M[4 * a + 2]) + M[4 * a + 3];
+              y[a] = apply_row(M, x, a);
               room = std::min(room, std::min(y[a] - g.lo[a], g.hi[a] - y[a]));
             }
             const T L = room >= rad[c] ? T(lip) : T(lip) + T(1);
@@ -489,7 +502,7 @@ torch::Tensor area_below(torch::Tensor T_rel, torch::Tensor pts, torch::Tensor w
             T q[3];
             bool inside = true;
             for (int a = 0; a < 3; ++a) {
-              q[a] = (xp[0] * M[4 * a] + xp[1] * M[4 * a + 1] + xp[2] * M[4 * a + 2]) + M[4 * a + 3];
+              q[a] = apply_row(M, xp, a);
               inside = inside && q[a] >= lo[a] && q[a] <= hi[a];
             }
             if (inside && g(q) < thr) acc += wt[i];
@@ -519,15 +532,7 @@ std::vector<torch::Tensor> min_sdf(torch::Tensor T_rel, torch::Tensor pts, torch
   torch::Tensor arg = torch::empty({S}, T_rel.options().dtype(torch::kLong));
   AT_DISPATCH_FLOATING_TYPES(T_rel.scalar_type(), "min_sdf", [&] {
     using T = scalar_t;
-    Grid<T> g;
-    g.values = grid.data_ptr<float>();
-    for (int a = 0; a < 3; ++a) {
-      g.lo[a] = glo.data_ptr<T>()[a];
-      g.hi[a] = ghi.data_ptr<T>()[a];
-      g.top[a] = gtop.data_ptr<T>()[a];
-      g.strides[a] = strides[a];
-    }
-    g.inv_h = T(inv_h);
+    const Grid<T> g = make_grid<T>(grid, glo, ghi, gtop, strides, inv_h);
     const T* Tr = T_rel.data_ptr<T>();
     const T* X = pts.data_ptr<T>();
     const T* cen = C > 0 ? centres.data_ptr<T>() : nullptr;
@@ -546,7 +551,7 @@ std::vector<torch::Tensor> min_sdf(torch::Tensor T_rel, torch::Tensor pts, torch
           const T* xp = X + 3 * i;
           T q[3];
           for (int a = 0; a < 3; ++a)
-            q[a] = (xp[0] * Mt[4 * a] + xp[1] * Mt[4 * a + 1] + xp[2] * Mt[4 * a + 2]) + Mt[4 * a + 3];
+            q[a] = apply_row(Mt, xp, a);
           const T d = g(q);
           if (d < best || (d == best && i < bi)) {
             best = d;
@@ -561,7 +566,7 @@ std::vector<torch::Tensor> min_sdf(torch::Tensor T_rel, torch::Tensor pts, torch
             T y[3];
             T room = std::numeric_limits<T>::infinity();
             for (int a = 0; a < 3; ++a) {
-              y[a] = (x[0] * Mt[4 * a] + x[1] * Mt[4 * a + 1] + x[2] * Mt[4 * a + 2]) + Mt[4 * a + 3];
+              y[a] = apply_row(Mt, x, a);
               room = std::min(room, std::min(y[a] - g.lo[a], g.hi[a] - y[a]));
             }
             const T L = room >= rad[c] ? T(lip) : T(lip) + T(1);
