@@ -890,8 +890,8 @@ class CPFGrasp:
             positions = (res_u[..., None] + k_pos) / c.n_particles  # systematic resampling
             out_k = fast.call(
                 "cpf_filter",
-                pts,
-                frames,
+                pts.contiguous(),
+                frames.contiguous(),
                 K["E"].contiguous(),
                 K["nrm"].contiguous(),
                 *snapper.kernel_tables(dtype),

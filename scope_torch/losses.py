@@ -584,26 +584,37 @@ def _penetration_smooth(ctx: SmoothPairContext) -> torch.Tensor:
     return 1e3 * penetration_smooth(d, ctx.refine_config.margin, areas)  # mm^3
 
 
-def surface_clusters(obj: Any, dtype: torch.dtype) -> PointClusters:
-    """:class:`PointClusters` of ``obj.surface_points`` in ``dtype``, built once and kept in the
-    model's ``derived_tables`` (built per call for an object without that store)."""
-    key = ("surface_clusters", dtype)
+def cached_clusters(obj: Any, key: tuple, build: Callable[[], PointClusters]) -> PointClusters:
+    """``build()`` once per ``key`` in the object model's ``derived_tables`` (point clusters are
+    ~10 ms to build; an object without that store gets them built per call)."""
     tables = getattr(obj, "derived_tables", None)
     if isinstance(tables, dict) and key in tables:
         return tables[key]
-    out = point_clusters(torch.as_tensor(obj.surface_points).to(dtype))
+    out = build()
     if isinstance(tables, dict):
         tables[key] = out
     return out
 
 
+def surface_clusters(obj: Any, dtype: torch.dtype) -> PointClusters:
+    """:class:`PointClusters` of ``obj.surface_points`` in ``dtype``, kept on the model."""
+    return cached_clusters(
+        obj,
+        ("surface_clusters", dtype),
+        lambda: point_clusters(torch.as_tensor(obj.surface_points).to(dtype)),
+    )
+
+
 def _cone_costs(R: torch.Tensor, p: torch.Tensor, cone: Any, w: torch.Tensor, W: torch.Tensor):
-    """The friction-cone fit's cost ``(...)`` (the fused kernel on the CPU, else eager)."""
-    if fast.enabled() and R.device.type == "cpu" and not torch.is_grad_enabled():
+    """The friction-cone fit's cost ``(...)``: ``W`` the diagonal ``(..., 6)`` of Sigma_m^-1
+    (the fused kernel on the CPU, else eager) or the full ``(..., 6, 6)`` (eager)."""
+    full = W.dim() == w.dim() + 1
+    if not full and fast.enabled() and R.device.type == "cpu" and not torch.is_grad_enabled():
         return fast.cone_fit(R, p, cone, w, W, check=False)[1]
     from .nnls import cone_nnls_from_frame
 
-    return cone_nnls_from_frame(R, p, cone, w, W, weight_kind="diagonal", check=False).cost
+    kind = "full" if full else "diagonal"
+    return cone_nnls_from_frame(R, p, cone, w, W, weight_kind=kind, check=False).cost
 
 
 def joint_contact(
@@ -630,6 +641,7 @@ def joint_contact(
 
     Returns ``{"L_J", "gap", "tangency", "qp_tool", "qp_poker"}``, each ``(*B, Np, Nt)``.
     """
+    from .cpf import measurement_weight
     from .nnls import FrictionCone
 
     dt = T_poker.dtype
@@ -665,8 +677,10 @@ def joint_contact(
     for k, R, r in (("qp_tool", R_t, r_t), ("qp_poker", R_p, r_p)):
         m = getattr(event, "tool" if k == "qp_tool" else "poker")
         w = m.wrench.reshape(*m.wrench.shape[:b], 1, 1, 6)
-        W = (1.0 / torch.diagonal(m.wrench_cov, dim1=-2, dim2=-1)).reshape(*w.shape)
-        out[k] = _cone_costs(R, r, cone, w.expand(*R.shape[:-2], 6), W.expand(*R.shape[:-2], 6))
+        W = measurement_weight(m.wrench_cov)  # (..., 6) diagonal or (..., 6, 6) full
+        tail = W.shape[b:]
+        W = W.reshape(*W.shape[:b], 1, 1, *tail).expand(*R.shape[:-2], *tail)
+        out[k] = _cone_costs(R, r, cone, w.expand(*R.shape[:-2], 6), W)
     out["L_J"] = out["qp_tool"] + out["qp_poker"] + (gap / gap_sigma).square()
     if tangency_sigma is not None:
         out["L_J"] = out["L_J"] + tangency / tangency_sigma**2

@@ -640,9 +640,9 @@ class ObjectModel:
                 self.sdf_lipschitz,
             )
             return v.reshape(batch), i.reshape(batch)
-        pts = points.to(T.dtype)
-        placed = pts @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
-        d, _ = self.sdf(placed, compute_grad=False)
+        from .geometry import transform_points
+
+        d, _ = self.sdf(transform_points(T, points.to(T.dtype)), compute_grad=False)
         return d.min(-1)
 
     @property

@@ -34,6 +34,7 @@ from .losses import (
     PAIR_LOSSES,
     PairContext,
     PointClusters,
+    cached_clusters,
     pair_score,
     penetration_term,
     point_clusters,
@@ -683,8 +684,7 @@ class Scope:
 
     def _penetration_clusters(self, obj: Any, dtype: torch.dtype) -> PointClusters:
         """The poker's N_PP point set, clustered: built once per (object, point-set settings,
-        dtype) and kept in the object model's ``derived_tables`` (the clustering is ~10 ms,
-        a sixth of a trial); an object without that store gets it built per run."""
+        dtype) and kept on the object model (:func:`~scope_torch.losses.cached_clusters`)."""
         c = self.config
         key = (
             "penetration_clusters",
@@ -693,13 +693,7 @@ class Scope:
             c.penetration_points,
             dtype,
         )
-        tables = getattr(obj, "derived_tables", None)
-        if isinstance(tables, dict) and key in tables:
-            return tables[key]
-        out = point_clusters(*self._penetration_set(obj, dtype))
-        if isinstance(tables, dict):
-            tables[key] = out
-        return out
+        return cached_clusters(obj, key, lambda: point_clusters(*self._penetration_set(obj, dtype)))
 
     def _pair_losses(
         self,

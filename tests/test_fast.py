@@ -856,3 +856,24 @@ def test_draws_replay_through_the_fast_path(events3, kernel_calls):
     torch.testing.assert_close(part.costs, full.costs[1:3], rtol=1e-12, atol=0)
     assert len(kernel_calls) == (3 if HAVE_KERNELS else 0)
     assert math.isfinite(float(full.costs.sum()))
+
+
+@needs_kernels
+def test_raw_kernels_refuse_bad_arguments():
+    """The kernels read raw pointers: a call with the wrong dtype, layout, shape or an index out
+    of range raises (RuntimeError naming the argument) instead of reading the wrong memory."""
+    k = fast.kernels()
+    cone = FrictionCone(0.4, 8, dtype=D).consts()
+    E, nrm = cone["E"].contiguous(), cone["nrm"].contiguous()
+    R = torch.eye(3, dtype=D).reshape(1, 9).repeat(2, 1)
+    p, w, W = torch.zeros(2, 3, dtype=D), torch.zeros(2, 6, dtype=D), torch.ones(2, 6, dtype=D)
+    k.cone_fit_frames(R, p, E, nrm, w, W)  # the good call runs
+    with pytest.raises(RuntimeError, match="p must be Double"):
+        k.cone_fit_frames(R, p.float(), E, nrm, w, W)
+    with pytest.raises(RuntimeError, match="R must be contiguous"):
+        k.cone_fit_frames(torch.eye(3, dtype=D).reshape(9, 1).repeat(1, 2).T, p, E, nrm, w, W)
+    with pytest.raises(RuntimeError, match="w must hold 2 x 6"):
+        k.cone_fit_frames(R, p, E, nrm, w[:1], W)
+    pts = torch.zeros(4, 3, dtype=D)
+    with pytest.raises(RuntimeError, match="frames must hold 4 x 9"):
+        k.cost_table(pts, torch.zeros(3, 9, dtype=D), E, nrm, R, p, w, W)

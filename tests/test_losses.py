@@ -183,6 +183,23 @@ def test_joint_contact_is_near_zero_at_the_truth_and_grows_away_from_it():
     with fast.use_fast(False):
         eager = losses.joint_contact(ev, Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]
     torch.testing.assert_close(eager, away_t, rtol=1e-9, atol=1e-9)
+    # a full Sigma_m is used as a full weight, not cut to its diagonal: a diagonal matrix given
+    # as full gives the same value (rounding only), a correlated one another value
+    import dataclasses
+
+    from scope_torch.events import ContactEvent
+
+    def with_cov(cov):
+        tool = dataclasses.replace(ev.tool, wrench_cov=cov)
+        return ContactEvent(ev.poker, tool, None, {}, False)
+
+    cov = ev.tool.wrench_cov.clone()
+    same = losses.joint_contact(with_cov(cov + 0.0), Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]
+    torch.testing.assert_close(same, away_t, rtol=1e-9, atol=1e-9)
+    corr = cov.clone()
+    corr[0, 1] = corr[1, 0] = 0.5 * float((cov[0, 0] * cov[1, 1]).sqrt())
+    other = losses.joint_contact(with_cov(corr), Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]
+    assert float((other - away_t).abs().max()) > 1e-6
 
 
 def test_register_pair_loss_checks_the_smooth_variant():

@@ -18,6 +18,20 @@
 
 namespace {
 
+// Every tensor argument: CPU, contiguous, of the expected dtype (the kernels read raw pointers;
+// a wrong call must raise, not read the wrong memory).
+void need(const torch::Tensor& t, const char* name, at::ScalarType dtype) {
+  TORCH_CHECK(t.device().is_cpu(), "scope_torch.fast: ", name, " must be a CPU tensor");
+  TORCH_CHECK(t.is_contiguous(), "scope_torch.fast: ", name, " must be contiguous");
+  TORCH_CHECK(t.scalar_type() == dtype, "scope_torch.fast: ", name, " must be ",
+              c10::toString(dtype), ", got ", c10::toString(t.scalar_type()));
+}
+
+void need_rows(const torch::Tensor& t, const char* name, int64_t rows, int64_t cols) {
+  TORCH_CHECK(t.dim() >= 1 && t.size(0) == rows && t.numel() == rows * cols, "scope_torch.fast: ",
+              name, " must hold ", rows, " x ", cols, " values, got shape ", t.sizes());
+}
+
 template <typename T>
 struct Cone {
   int nf;
@@ -314,6 +328,39 @@ std::vector<torch::Tensor> cpf_filter(
     torch::Tensor size, torch::Tensor obj, torch::Tensor R, torch::Tensor p, torch::Tensor w,
     torch::Tensor W, torch::Tensor idx0, torch::Tensor off, torch::Tensor pos, double spread,
     double qp_scale, bool move) {
+  const auto ft = w.scalar_type();
+  const auto L = torch::kLong;
+  const int64_t rows = idx0.size(0), N = idx0.size(1), S = pos.size(0), R_ = pts.size(0);
+  const int64_t n_obj = start.size(0), nf = E.size(1);
+  for (auto [t, n] : {std::pair{pts, "pts"}, {frames, "frames"}, {E, "E"}, {nrm, "nrm"},
+                      {neg_lo, "neg_lo"}, {top, "top"}, {R, "R"}, {p, "p"}, {w, "w"}, {W, "W"},
+                      {off, "offsets"}, {pos, "positions"}})
+    need(t, n, ft);
+  for (auto [t, n] : {std::pair{strides, "strides"}, {cstart, "cell_start"}})
+    need(t, n, torch::kDouble);
+  for (auto [t, n] : {std::pair{cell_nearest, "cell_nearest"}, {knn, "knn"}, {start, "start"},
+                      {size, "size"}, {obj, "obj"}, {idx0, "idx"}})
+    need(t, n, L);
+  TORCH_CHECK(idx0.dim() == 2 && nf >= 3 && nf <= 16, "scope_torch.fast: bad idx or cone");
+  need_rows(pts, "pts", R_, 3);
+  need_rows(frames, "frames", R_, 9);
+  need_rows(knn, "knn", R_, knn.size(1));
+  need_rows(E, "E", 3, nf);
+  need_rows(nrm, "nrm", 3, nf);
+  for (auto [t, n, c] : {std::tuple{neg_lo, "neg_lo", 3}, {top, "top", 3}, {strides, "strides", 3},
+                         {cstart, "cell_start", 1}, {size, "size", 1}})
+    need_rows(t, n, n_obj, c);
+  for (auto [t, n, c] : {std::tuple{R, "R", 9}, {p, "p", 3}, {w, "w", 6}, {W, "W", 6},
+                         {obj, "obj", 1}})
+    need_rows(t, n, rows, c);
+  TORCH_CHECK(off.numel() == S * rows * N * 3 && pos.numel() == S * rows * N,
+              "scope_torch.fast: offsets/positions must be (steps, rows, N[, 3])");
+  TORCH_CHECK(obj.numel() == 0 || (obj.min().item<int64_t>() >= 0 &&
+                                   obj.max().item<int64_t>() < n_obj),
+              "scope_torch.fast: obj out of range");
+  TORCH_CHECK(idx0.numel() == 0 || (idx0.min().item<int64_t>() >= 0 &&
+                                    idx0.max().item<int64_t>() < R_),
+              "scope_torch.fast: idx out of range");
   torch::Tensor idx = idx0.clone();
   const auto opts = w.options();
   torch::Tensor force = torch::zeros({idx.size(0), idx.size(1), 3}, opts);
@@ -332,6 +379,14 @@ torch::Tensor cost_table(torch::Tensor pts, torch::Tensor frames, torch::Tensor 
                          torch::Tensor nrm, torch::Tensor R, torch::Tensor p, torch::Tensor w,
                          torch::Tensor W) {
   const int64_t rows = R.size(0), n = pts.size(0);
+  for (auto [t, nm] : {std::pair{pts, "pts"}, {frames, "frames"}, {E, "E"}, {nrm, "nrm"},
+                       {R, "R"}, {p, "p"}, {w, "w"}, {W, "W"}})
+    need(t, nm, w.scalar_type());
+  TORCH_CHECK(E.dim() == 2 && E.size(1) >= 3 && E.size(1) <= 16, "scope_torch.fast: bad cone");
+  need_rows(pts, "pts", n, 3);
+  need_rows(frames, "frames", n, 9);
+  for (auto [t, nm, c] : {std::tuple{R, "R", 9}, {p, "p", 3}, {w, "w", 6}, {W, "W", 6}})
+    need_rows(t, nm, rows, c);
   torch::Tensor out = torch::empty({rows, n}, w.options());
   AT_DISPATCH_FLOATING_TYPES(w.scalar_type(), "cost_table", [&] {
     using T = scalar_t;
@@ -360,6 +415,11 @@ torch::Tensor cost_table(torch::Tensor pts, torch::Tensor frames, torch::Tensor 
 std::vector<torch::Tensor> cone_fit_frames(torch::Tensor R, torch::Tensor p, torch::Tensor E,
                                            torch::Tensor nrm, torch::Tensor w, torch::Tensor W) {
   const int64_t B = R.size(0);
+  for (auto [t, nm] : {std::pair{R, "R"}, {p, "p"}, {E, "E"}, {nrm, "nrm"}, {w, "w"}, {W, "W"}})
+    need(t, nm, w.scalar_type());
+  TORCH_CHECK(E.dim() == 2 && E.size(1) >= 3 && E.size(1) <= 16, "scope_torch.fast: bad cone");
+  for (auto [t, nm, c] : {std::tuple{R, "R", 9}, {p, "p", 3}, {w, "w", 6}, {W, "W", 6}})
+    need_rows(t, nm, B, c);
   torch::Tensor force = torch::empty({B, 3}, w.options());
   torch::Tensor cost = torch::empty({B}, w.options());
   AT_DISPATCH_FLOATING_TYPES(w.scalar_type(), "cone_fit_frames", [&] {
@@ -442,6 +502,43 @@ inline T apply_row(const T* M, const T* x, int a) {
   return (x[0] * M[4 * a] + x[1] * M[4 * a + 1] + x[2] * M[4 * a + 2]) + M[4 * a + 3];
 }
 
+void need_grid(const torch::Tensor& grid, const torch::Tensor& glo, const torch::Tensor& ghi,
+               const torch::Tensor& gtop, const std::vector<int64_t>& strides,
+               at::ScalarType ft) {
+  need(grid, "grid", torch::kFloat);
+  for (auto [t, n] : {std::pair{glo, "grid lo"}, {ghi, "grid hi"}, {gtop, "grid top"}}) {
+    need(t, n, ft);
+    TORCH_CHECK(t.numel() == 3, "scope_torch.fast: ", n, " must have 3 values");
+  }
+  TORCH_CHECK(strides.size() == 3, "scope_torch.fast: grid strides must have 3 values");
+  // the last cell's far corner must lie inside the grid
+  int64_t far = 0;
+  for (int a = 0; a < 3; ++a) {
+    const double t = gtop.to(torch::kDouble).data_ptr<double>()[a];
+    far += (int64_t(t) + 1) * strides[a];
+  }
+  TORCH_CHECK(far < grid.numel(), "scope_torch.fast: grid top/strides exceed the grid");
+}
+
+void need_clusters(const torch::Tensor& centres, const torch::Tensor& radii,
+                   const torch::Tensor& members, const torch::Tensor& counts, int64_t M,
+                   at::ScalarType ft) {
+  const int64_t C = centres.size(0);
+  need(centres, "centres", ft);
+  need(radii, "radii", ft);
+  need(members, "members", torch::kLong);
+  need(counts, "counts", torch::kLong);
+  if (C == 0) return;
+  need_rows(centres, "centres", C, 3);
+  need_rows(radii, "radii", C, 1);
+  need_rows(counts, "counts", C, 1);
+  TORCH_CHECK(members.dim() == 2 && members.size(0) == C, "scope_torch.fast: members (C, P)");
+  TORCH_CHECK(counts.max().item<int64_t>() <= members.size(1) && counts.min().item<int64_t>() >= 0,
+              "scope_torch.fast: counts exceed the members table");
+  TORCH_CHECK(members.min().item<int64_t>() >= 0 && members.max().item<int64_t>() < M,
+              "scope_torch.fast: member index out of range");
+}
+
 // Per placement T_rel (S, 4, 4): the summed weights of the points whose SDF is below
 // `threshold`, visiting only the clusters whose bounding sphere comes near the padded box
 // [blo, bhi] and only their points inside it (losses.PointClusters.area_below).
@@ -451,6 +548,23 @@ torch::Tensor area_below(torch::Tensor T_rel, torch::Tensor pts, torch::Tensor w
                          torch::Tensor glo, torch::Tensor ghi, torch::Tensor gtop,
                          std::vector<int64_t> strides, double inv_h, torch::Tensor blo,
                          torch::Tensor bhi, double threshold, double lip) {
+  const auto ft = T_rel.scalar_type();
+  need(T_rel, "T_rel", ft);
+  need(pts, "pts", ft);
+  need(weights, "weights", ft);
+  need(blo, "box lo", ft);
+  need(bhi, "box hi", ft);
+  need_rows(T_rel, "T_rel", T_rel.size(0), 16);
+  need_rows(pts, "pts", pts.size(0), 3);
+  need_rows(weights, "weights", pts.size(0), 1);
+  TORCH_CHECK(blo.numel() == 3 && bhi.numel() == 3, "scope_torch.fast: box bounds need 3 values");
+  need_grid(grid, glo, ghi, gtop, strides, ft);
+  need_clusters(centres, radii, members, counts, pts.size(0), ft);
+  TORCH_CHECK(centres.size(0) > 0, "scope_torch.fast: area_below needs clusters");
+  if (place_mask.numel() > 0) {
+    need(place_mask, "mask", torch::kBool);
+    TORCH_CHECK(place_mask.numel() == T_rel.size(0), "scope_torch.fast: one mask entry per placement");
+  }
   const int64_t S = T_rel.size(0), C = centres.size(0), P = members.size(1);
   torch::Tensor out = torch::zeros({S}, T_rel.options());
   AT_DISPATCH_FLOATING_TYPES(T_rel.scalar_type(), "area_below", [&] {
@@ -526,6 +640,14 @@ std::vector<torch::Tensor> min_sdf(torch::Tensor T_rel, torch::Tensor pts, torch
                                    std::vector<int64_t> strides, double inv_h,
                                    torch::Tensor centres, torch::Tensor radii,
                                    torch::Tensor members, torch::Tensor counts, double lip) {
+  const auto ft = T_rel.scalar_type();
+  need(T_rel, "T_rel", ft);
+  need(pts, "pts", ft);
+  need_rows(T_rel, "T_rel", T_rel.size(0), 16);
+  need_rows(pts, "pts", pts.size(0), 3);
+  TORCH_CHECK(pts.size(0) > 0, "scope_torch.fast: min_sdf needs at least one point");
+  need_grid(grid, glo, ghi, gtop, strides, ft);
+  need_clusters(centres, radii, members, counts, pts.size(0), ft);
   const int64_t S = T_rel.size(0), M = pts.size(0), C = centres.size(0);
   const int64_t P = C > 0 ? members.size(1) : 0;
   torch::Tensor val = torch::empty({S}, T_rel.options());
