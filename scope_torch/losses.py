@@ -25,6 +25,7 @@ __all__ = [
     "contact_consistency",
     "force_alignment",
     "penetration_count",
+    "model_error_cov",
     "penetrated_area",
     "penetration_loss",
     "penetration_smooth",
@@ -617,6 +618,33 @@ def _cone_costs(R: torch.Tensor, p: torch.Tensor, cone: Any, w: torch.Tensor, W:
     return cone_nnls_from_frame(R, p, cone, w, W, weight_kind=kind, check=False).cost
 
 
+def model_error_cov(
+    wrench: torch.Tensor, cov: torch.Tensor, force_sigma: float, lever_sigma: float
+) -> torch.Tensor:
+    """``Sigma_m`` plus a model-error floor that scales with the measured force ``|f|``:
+    ``(force_sigma |f|)^2`` on each force axis (a relative force error; 0.05 is ~3 deg of
+    direction) and ``(lever_sigma |f|)^2`` on each torque axis (a lever-arm error in metres,
+    i.e. a contact point that is ``lever_sigma`` off). ``wrench (..., 6)``, ``cov (..., 6, 6)``;
+    returns ``(..., 6, 6)``, diagonal where ``cov`` is."""
+    if force_sigma < 0 or lever_sigma < 0:
+        raise ValueError(
+            f"model_error_cov needs force_sigma, lever_sigma >= 0, got {force_sigma}, {lever_sigma}"
+        )
+    f = wrench[..., :3].norm(dim=-1, keepdim=True)  # (..., 1)
+    add = torch.cat(
+        (
+            force_sigma * f,
+            force_sigma * f,
+            force_sigma * f,
+            lever_sigma * f,
+            lever_sigma * f,
+            lever_sigma * f,
+        ),
+        -1,
+    ).square()
+    return cov + torch.diag_embed(add.to(cov))
+
+
 def joint_contact(
     event: Any,
     T_poker: torch.Tensor,
@@ -625,6 +653,7 @@ def joint_contact(
     n_f: int,
     gap_sigma: float,
     tangency_sigma: float | None = None,
+    model_sigma: tuple[float, float] | None = None,
 ) -> dict[str, torch.Tensor]:
     """One contact, from the geometry of a pose pair, explaining both arms' wrenches.
 
@@ -638,6 +667,12 @@ def joint_contact(
     ``tangency_sigma``, ``|n_tool + n_poker|^2 / tangency_sigma^2``: touching surfaces are
     tangent, their outward normals opposite (``n_poker`` is the normal of the poker's surface
     sample, so it carries the sampling's resolution).
+
+    ``model_sigma = (force_sigma, lever_sigma)`` adds the model's own error to each arm's
+    Sigma_m before whitening (:func:`model_error_cov`): the contact point of a pose pair is
+    only as exact as the surface sampling and the SE(2) model (the rig's calibration error is
+    outside it), a millimetre or so, while the poking arm's F/T sensor fixes the force's line
+    of action to a fraction of that; without the floor one such touch outweighs all others.
 
     Returns ``{"L_J", "gap", "tangency", "qp_tool", "qp_poker"}``, each ``(*B, Np, Nt)``.
     """
@@ -677,7 +712,10 @@ def joint_contact(
     for k, R, r in (("qp_tool", R_t, r_t), ("qp_poker", R_p, r_p)):
         m = getattr(event, "tool" if k == "qp_tool" else "poker")
         w = m.wrench.reshape(*m.wrench.shape[:b], 1, 1, 6)
-        W = measurement_weight(m.wrench_cov)  # (..., 6) diagonal or (..., 6, 6) full
+        cov = m.wrench_cov
+        if model_sigma is not None:
+            cov = model_error_cov(m.wrench, cov, *model_sigma)
+        W = measurement_weight(cov)  # (..., 6) diagonal or (..., 6, 6) full
         tail = W.shape[b:]
         W = W.reshape(*W.shape[:b], 1, 1, *tail).expand(*R.shape[:-2], *tail)
         out[k] = _cone_costs(R, r, cone, w.expand(*R.shape[:-2], 6), W)

@@ -35,11 +35,13 @@ from .losses import (
     PairContext,
     PointClusters,
     cached_clusters,
+    joint_contact,
     pair_score,
     penetration_term,
     point_clusters,
 )
 from .pose_prior import UniformBoxPrior
+from .pose_search import PoseSearchConfig, search_pairs
 from .refine import RefineConfig, refine_kept
 from .resample import low_variance_resample, normalize_log_weights
 
@@ -148,6 +150,16 @@ class ScopeConfig:
             one; the touches so far may tell. 0: continue from the previous particles only. On
             24 tuning rigs the effect on E_agg after three touches was a trend within the noise
             (docs/multitouch.md); it costs about one trial's cost-table work per touch so far.
+        search: several touches (not in the paper; on by default, None returns the filter's
+            kept pairs as before): after the pose iterations of a run with several touches (at
+            least one of which hit), a
+            cross-entropy search over pose pairs on the joint contact model of every touch
+            and the misses' free space (:mod:`scope_torch.pose_search`), started from the
+            kept pairs; its ``N_opp`` best pairs become the result's poses (weights
+            ``exp(search.spread * S)``), with CPFGrasp's contacts re-fitted on them. A single
+            touch is never searched (the paper's SCOPE). On 24 tuning rigs it lowered E_agg
+            after three touches by 1.18 +- 0.43 (docs/multitouch.md, "The pose search over
+            all touches"); it costs about 0.3 s per trial and update on 2 cores.
     """
 
     n_clp: int = 20
@@ -193,6 +205,7 @@ class ScopeConfig:
     miss_path_poses: int = 8
     touch_tol: float = 0.001
     rejuvenate: int = 100
+    search: PoseSearchConfig | None = field(default_factory=PoseSearchConfig)
 
     def __post_init__(self) -> None:
         for name, allowed in (
@@ -210,6 +223,19 @@ class ScopeConfig:
                     "ScopeConfig.refine must be None or a scope_torch.refine.RefineConfig, got "
                     f"{type(self.refine).__name__}"
                 )
+        if self.search is not None and not isinstance(self.search, PoseSearchConfig):
+            raise TypeError(
+                "ScopeConfig.search must be None or a scope_torch.pose_search.PoseSearchConfig, "
+                f"got {type(self.search).__name__}"
+            )
+        if (
+            self.search is not None
+            and self.search.size(self.n_opp) - self.search.fresh < self.n_opp
+        ):
+            raise ValueError(
+                f"ScopeConfig.search: n - fresh ({self.search.n - self.search.fresh}) must be at "
+                f"least n_opp ({self.n_opp}), the pairs it keeps (or leave search.n None)"
+            )
         if self.num_threads is not None and (
             not isinstance(self.num_threads, int) or self.num_threads < 1
         ):
@@ -370,6 +396,10 @@ class ScopeResult:
         touch_contacts: with several touches, {"poker", "tool"}: ContactBelief of every touch
             for the kept pairs, batch ``(..., K, N_opp)`` (``contacts`` holds the last touch's);
             None for a single touch.
+        search: when ``ScopeConfig.search`` ran: ``{"start_score" (...,): the best pair score
+            of the filter's kept pairs, "score" (..., N_opp): the found pairs' scores,
+            "xzt_poker", "xzt_tool" (..., N_opp, 3): the filter's kept pairs before the search,
+            "elapsed_s"}``; else None.
     """
 
     poses: dict[str, PoseBelief]
@@ -382,6 +412,7 @@ class ScopeResult:
     elapsed_s: float = 0.0
     events: list[ContactEvent] = field(default_factory=list)
     touch_contacts: dict[str, ContactBelief] | None = None
+    search: dict[str, torch.Tensor] | None = None
 
     def estimate_xzt(self) -> dict[str, torch.Tensor]:
         """Weighted SE(2) mean of each object's kept pose particles, ``(..., 3)``."""
@@ -858,12 +889,46 @@ class Scope:
             last = (kept, log_w, bel, last_bel, T, refined)
             xzt = new
         kept, log_w, bel, last_bel, T, refined = last
+        final_xzt = {k: history[-1][f"xzt_{k}"] for k in OBJECTS}
+        search_info = None
+        if K > 1 and c.search is not None and bool((hit_w > 0).any()):
+            t_s = time.perf_counter()
+            found = self._search(ev, event, miss, hit_w, nominal, pen_set, final_xzt, gen)
+            search_info = {
+                "start_score": found.start_score,
+                "score": found.score,
+                **{f"xzt_{k}": final_xzt[k] for k in OBJECTS},
+            }
+            final_xzt = found.xzt
+            log_w = normalize_log_weights(c.search.spread * found.score)
+            T = {k: geo.se2_to_matrix(final_xzt[k]) @ nominal[k] for k in OBJECTS}
+            Tt = {k: T[k].unsqueeze(nb).expand(*B, K, n, 4, 4) for k in OBJECTS}
+            bel = dict(
+                zip(
+                    OBJECTS,
+                    self.cpf.run_many(
+                        [getattr(ev, k) for k in OBJECTS],
+                        T_ee_obj=[Tt[k] for k in OBJECTS],
+                        generator=gen,
+                        check=False,
+                    ),
+                    strict=True,
+                )
+            )
+            last_bel = {k: _touch_belief(bel[k], K - 1, nb) for k in OBJECTS}
+            ar = torch.arange(n, device=log_w.device).expand(*B, n)
+            kept, refined = {"poker": ar, "tool": ar}, None
+            draw = low_variance_resample(log_w, generator=gen)
+            xzt = {
+                k: torch.gather(final_xzt[k], -2, draw[..., None].expand(*B, n, 3)) for k in OBJECTS
+            }
+            search_info["elapsed_s"] = torch.tensor(time.perf_counter() - t_s)
         poses, contacts = {}, {}
         touch_contacts = {} if multi else None
         for k in OBJECTS:
             idx = kept[k]
             poses[k] = PoseBelief(
-                xzt=history[-1][f"xzt_{k}"],
+                xzt=final_xzt[k],
                 T_ee_obj=torch.gather(T[k], -3, idx[..., None, None].expand(*B, n, 4, 4)),
                 log_weights=log_w,
             )
@@ -888,7 +953,80 @@ class Scope:
             elapsed_s=time.perf_counter() - t0,
             events=list(touches),
             touch_contacts=touch_contacts,
+            search=search_info,
         )
+
+    def _search(
+        self,
+        ev: ContactEvent,
+        event0: ContactEvent,
+        miss: torch.Tensor,
+        hit_w: torch.Tensor,
+        nominal: dict[str, torch.Tensor],
+        pen_set: PointClusters | None,
+        start: dict[str, torch.Tensor],
+        gen: torch.Generator,
+    ) -> Any:
+        """The several-touch pose search (:mod:`scope_torch.pose_search`) from the kept pairs:
+        every pair scored by its summed joint contact loss over the touches that hit, the
+        misses' free space, the optional prior term, and grasp validity."""
+        c, s = self.config, self.config.search
+        B = tuple(event0.batch_shape)
+        nb, K = len(B), ev.batch_shape[-1]
+        hit = hit_w > 0
+        any_miss = bool((~hit).any()) and c.eta_miss > 0
+        if any_miss and pen_set is None:
+            pen_set = self._penetration_clusters(event0.poker.object, nominal["poker"].dtype)
+
+        def score(xp: torch.Tensor, xt: torch.Tensor) -> torch.Tensor:
+            N = xp.shape[-2]
+            T = {
+                "poker": geo.se2_to_matrix(xp) @ nominal["poker"],
+                "tool": geo.se2_to_matrix(xt) @ nominal["tool"],
+            }
+            Tk = {k: T[k].unsqueeze(nb).expand(*B, K, N, 4, 4) for k in OBJECTS}
+            j = joint_contact(
+                ev,
+                Tk["poker"],
+                Tk["tool"],
+                c.mu,
+                c.n_f,
+                s.gap_sigma,
+                s.tangency_sigma,
+                (s.force_sigma, s.lever_sigma),
+            )["L_J"]
+            if s.robust is not None:
+                j = s.robust * torch.log1p(j / s.robust)
+            S = torch.where(hit[..., None, None], j, torch.zeros((), dtype=j.dtype)).sum(nb)
+            if any_miss:
+                S = S + c.eta_miss * self._free_space(ev, Tk, miss, pen_set)
+            if self.prior is not None and c.eta_prior:
+                lp = {
+                    k: self.prior.log_prob(x, {"event": event0, "object": k})
+                    .detach()
+                    .to(S)
+                    .clamp(min=-1e4)
+                    for k, x in (("poker", xp), ("tool", xt))
+                }
+                S = S - c.eta_prior * (lp["poker"][..., :, None] + lp["tool"][..., None, :])
+            ok = (
+                self._valid("poker", event0.poker, xp)[..., :, None]
+                & self._valid("tool", event0.tool, xt)[..., None, :]
+            )
+            return torch.where(ok, S, torch.full((), math.inf, dtype=S.dtype))
+
+        dtype = nominal["poker"].dtype
+        box = {k: torch.tensor(c.init_box[k], dtype=dtype) for k in OBJECTS}
+        with torch.no_grad():  # a discrete search: no graph (and the fused cone fits)
+            return search_pairs(
+                score,
+                start,
+                lambda k, m: self._sample_init(k, event0, gen, dtype, m),
+                box,
+                c.n_opp,
+                s,
+                gen,
+            )
 
     def _free_space(
         self,

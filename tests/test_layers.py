@@ -27,6 +27,7 @@ BOTTOM = (
     "grasp",
     "observer",
     "pose_prior",
+    "pose_search",
     "io",
 )
 ESTIMATORS = ("scope", "refine", "priors", "active", "filters")

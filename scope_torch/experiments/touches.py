@@ -158,6 +158,7 @@ def run(
             candidates=candidates,
             policies=list(policies),
             plot_dir=plot_dir,
+            search=(config or ScopeConfig()).search is not None,
             threads=torch.get_num_threads(),
             rig_build_s=(time.perf_counter() - t0) / trials,
         ),
@@ -214,6 +215,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     s.add_argument("--candidates", type=positive_int, default=24, help="candidate pokes per rig")
     s.add_argument("--plot", default=None, help="folder for the E_agg-per-touch figure")
+    s.add_argument(
+        "--no-search",
+        action="store_true",
+        help="without the several-touch pose search (ScopeConfig(search=None)): the pose "
+        "particle filter's kept pairs are the result",
+    )
     s.set_defaults(func=_cmd)
     return s
 
@@ -236,6 +243,7 @@ def _cmd(args: argparse.Namespace) -> int:
         candidates=args.candidates,
         plot_dir=args.plot,
         quiet=args.quiet,
+        config=ScopeConfig(search=None) if args.no_search else None,
     )
     print(format(res))
     write_json(args.json, res)

@@ -1,0 +1,263 @@
+"""The several-touch pose search: the CEM on constructed scores, the model-error floor, and the
+search inside SCOPE (monotone, valid, scored as the joint contact model says, off for one touch)."""
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from scope_torch import geometry as geo
+from scope_torch import losses, sim
+from scope_torch.pose_search import PoseSearchConfig, search_pairs
+from scope_torch.scope import Scope, ScopeConfig
+
+D = torch.float64
+BOX = {"poker": torch.tensor([0.01, 0.01, 0.7], dtype=D), "tool": torch.tensor([0.03, 0.03, 0.7])}
+
+
+def _draw(B, gen):
+    def draw(k, m):
+        return (2 * torch.rand(*B, m, 3, generator=gen, dtype=D) - 1) * BOX[k].to(D)
+
+    return draw
+
+
+def _quadratic(a, b, scale):
+    """A pair score with a known minimum per trial: (a, b) of shape (B, 3); coupled, so the
+    best poker hypothesis depends on the tool's."""
+
+    def score(xp, xt):
+        dp = (xp - a[:, None]) / scale["poker"]
+        dt = (xt - b[:, None]) / scale["tool"]
+        S = dp.square().sum(-1)[..., :, None] + dt.square().sum(-1)[..., None, :]
+        cross = (dp[..., :, None, 2] - dt[..., None, :, 2]).square()
+        return S + cross
+
+    return score
+
+
+def test_search_finds_the_minimum_of_a_constructed_score():
+    gen = torch.Generator().manual_seed(0)
+    B = (4,)
+    a = (2 * torch.rand(4, 3, generator=gen, dtype=D) - 1) * BOX["poker"] * 0.8
+    b = (2 * torch.rand(4, 3, generator=gen, dtype=D) - 1) * BOX["tool"].to(D) * 0.8
+    scale = {k: v.to(D) * 0.03 for k, v in BOX.items()}
+    draw = _draw(B, gen)
+    start = {"poker": draw("poker", 5), "tool": draw("tool", 5)}
+    cfg = PoseSearchConfig(n=32, iterations=30)
+    r = search_pairs(_quadratic(a, b, scale), start, draw, BOX, 10, cfg, gen)
+    assert r.xzt["poker"].shape == (4, 10, 3) and r.score.shape == (4, 10)
+    # sorted, best first; better than where it started
+    assert bool((r.score[:, 1:] >= r.score[:, :-1]).all())
+    assert bool((r.score[:, 0] <= r.start_score).all())
+    # the minimum, within one unit of the score's scale (3 % of the box; the last moves are 2.4 %)
+    err_p = ((r.xzt["poker"][:, 0] - a) / scale["poker"]).abs()
+    err_t = ((r.xzt["tool"][:, 0] - b) / scale["tool"]).abs()
+    assert float(r.score[:, 0].max()) < 1.0, r.score[:, 0]  # S = 1: one scale unit away
+    assert float(err_p.max()) < 1.0 and float(err_t.max()) < 1.0, (err_p, err_t)
+    # the archive's pairs are distinct pairs
+    pairs = torch.cat((r.xzt["poker"], r.xzt["tool"]), -1)  # (B, 10, 6)
+    d = (pairs[:, :, None] - pairs[:, None, :]).abs().amax(-1)
+    off = ~torch.eye(10, dtype=torch.bool)
+    assert bool((d[:, off] > 0).all())
+    # inside the box
+    for k in BOX:
+        assert bool((r.xzt[k].abs() <= BOX[k].to(D) + 1e-15).all())
+
+
+def test_search_keeps_the_start_when_nothing_is_better_and_is_deterministic():
+    """The starting pairs are scored in the first iteration: a score whose minimum is the first
+    start pair returns it, exactly, as the best."""
+    B = (3,)
+    gen = torch.Generator().manual_seed(1)
+    draw = _draw(B, gen)
+    start = {"poker": draw("poker", 4), "tool": draw("tool", 4)}
+    a, b = start["poker"][:, 0].clone(), start["tool"][:, 0].clone()
+    scale = {k: torch.ones(3, dtype=D) for k in BOX}  # flat: moves barely change the score
+    score = _quadratic(a, b, scale)
+
+    def run(seed):
+        g = torch.Generator().manual_seed(seed)
+        st = {k: v.clone() for k, v in start.items()}
+        return search_pairs(score, st, _draw(B, g), BOX, 4, PoseSearchConfig(n=16), g)
+
+    r1, r2, r3 = run(5), run(5), run(6)
+    assert float(r1.start_score.abs().max()) == 0.0
+    assert torch.equal(r1.xzt["poker"][:, 0], a) and torch.equal(r1.xzt["tool"][:, 0], b)
+    assert torch.equal(r1.score, r2.score) and torch.equal(r1.xzt["tool"], r2.xzt["tool"])
+    assert not torch.equal(r1.xzt["tool"][:, 1:], r3.xzt["tool"][:, 1:])
+
+
+def test_search_never_keeps_an_infinite_score():
+    """Invalid hypotheses score inf and are never kept when valid ones exist."""
+    B = (2,)
+    gen = torch.Generator().manual_seed(2)
+    draw = _draw(B, gen)
+    start = {"poker": draw("poker", 3), "tool": draw("tool", 3)}
+
+    def score(xp, xt):
+        S = xp[..., :, None, 0] ** 2 + xt[..., None, :, 0] ** 2
+        bad = (xt[..., None, :, 2] > 0) | (xp[..., :, None, 2] > 0)
+        return torch.where(bad, torch.full((), math.inf, dtype=D), S)
+
+    start["poker"][..., 2] = -start["poker"][..., 2].abs()
+    start["tool"][..., 2] = -start["tool"][..., 2].abs()
+    r = search_pairs(score, start, draw, BOX, 3, PoseSearchConfig(n=16, iterations=6), gen)
+    assert bool(torch.isfinite(r.score).all())
+    assert bool((r.xzt["poker"][..., 2] <= 0).all() and (r.xzt["tool"][..., 2] <= 0).all())
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(n=0),
+        dict(iterations=0),
+        dict(n=16, fresh=16),
+        dict(fresh=-1),
+        dict(step=0.0),
+        dict(half_life=float("nan")),
+        dict(gap_sigma=0.0),
+        dict(lever_sigma=-1e-3),
+        dict(spread=0.5),
+        dict(tangency_sigma=0.0),
+        dict(robust=0.0),
+        dict(n=2.5),
+    ],
+)
+def test_search_config_refuses_bad_values(kw):
+    name = next(iter(kw))
+    with pytest.raises(ValueError, match=name):
+        PoseSearchConfig(**kw)
+
+
+def test_search_pairs_refuses_bad_arguments():
+    B = (2,)
+    gen = torch.Generator().manual_seed(0)
+    draw = _draw(B, gen)
+    cfg = PoseSearchConfig(n=16, fresh=4)
+    score = _quadratic(torch.zeros(2, 3, dtype=D), torch.zeros(2, 3, dtype=D), BOX)
+    with pytest.raises(ValueError, match="same shape"):
+        search_pairs(
+            score, {"poker": draw("poker", 3), "tool": draw("tool", 4)}, draw, BOX, 3, cfg, gen
+        )
+    with pytest.raises(ValueError, match="at most"):
+        search_pairs(
+            score, {"poker": draw("poker", 13), "tool": draw("tool", 13)}, draw, BOX, 3, cfg, gen
+        )
+    with pytest.raises(ValueError, match="keep"):
+        search_pairs(
+            score, {"poker": draw("poker", 3), "tool": draw("tool", 3)}, draw, BOX, 13, cfg, gen
+        )
+
+
+def test_scope_config_checks_the_search():
+    with pytest.raises(TypeError, match="search"):
+        ScopeConfig(search={"n": 32})
+    with pytest.raises(ValueError, match="n_opp"):
+        ScopeConfig(search=PoseSearchConfig(n=12, fresh=4))
+    # the default size follows N_opp: the archive, the fresh draws and 6 moves
+    assert ScopeConfig().search.size(10) == 24
+    assert ScopeConfig(n_opp=20).search.size(20) == 34
+
+
+# ---------------------------------------------------------------------------------------------
+# the model-error floor
+# ---------------------------------------------------------------------------------------------
+def test_model_error_cov_adds_the_floor_per_axis():
+    gen = torch.Generator().manual_seed(3)
+    w = torch.randn(5, 6, generator=gen, dtype=D)
+    cov = torch.diag_embed(torch.rand(5, 6, generator=gen, dtype=D) + 0.1)
+    out = losses.model_error_cov(w, cov, 0.05, 0.002)
+    f = w[:, :3].norm(dim=-1)
+    want = torch.diagonal(cov, dim1=-2, dim2=-1) + torch.stack(
+        [(0.05 * f) ** 2] * 3 + [(0.002 * f) ** 2] * 3, -1
+    )
+    assert torch.allclose(torch.diagonal(out, dim1=-2, dim2=-1), want, rtol=1e-14, atol=0)
+    assert torch.equal(
+        out - torch.diag_embed(torch.diagonal(out, dim1=-2, dim2=-1)), torch.zeros_like(out)
+    )
+    # a full covariance keeps its off-diagonal terms
+    A = torch.randn(6, 6, generator=gen, dtype=D)
+    full = A @ A.T + torch.eye(6, dtype=D)
+    o2 = losses.model_error_cov(w[0], full, 0.05, 0.002)
+    assert torch.equal(
+        (o2 - full) - torch.diag(torch.diagonal(o2 - full)), torch.zeros(6, 6, dtype=D)
+    )
+    with pytest.raises(ValueError, match="lever_sigma"):
+        losses.model_error_cov(w, cov, 0.05, -0.001)
+
+
+# ---------------------------------------------------------------------------------------------
+# inside SCOPE
+# ---------------------------------------------------------------------------------------------
+FAST = dict(n_os=4, n_cs=10)
+SEARCH = PoseSearchConfig(n=24, iterations=6, fresh=4)
+
+
+@pytest.fixture(scope="module")
+def touches():
+    """Three touches of one grasp (the same true in-hand poses), different contacts."""
+    evs = sim.sample_dual_arm_events(
+        3, seed=50, tool_spread=(0.0, 0.0, 0.0), poker_spread=(0.0, 0.0, 0.0)
+    )
+    return [evs[i] for i in range(3)]
+
+
+@pytest.fixture(scope="module")
+def searched(touches):
+    cfg = ScopeConfig(**FAST, search=SEARCH)
+    return cfg, Scope(cfg).run_sequence(touches, seed=2)
+
+
+def test_one_touch_is_never_searched(touches):
+    a = Scope(ScopeConfig(**FAST, search=SEARCH)).run(touches[0], seed=4)
+    b = Scope(ScopeConfig(**FAST)).run(touches[0], seed=4)
+    assert a.search is None
+    for k in ("poker", "tool"):
+        assert torch.equal(a.poses[k].xzt, b.poses[k].xzt)
+        assert torch.equal(a.particles[k], b.particles[k])
+
+
+def test_search_in_scope_is_monotone_valid_and_deterministic(touches, searched):
+    cfg, r = searched
+    s = r.search
+    assert s is not None and s["score"].shape == (cfg.n_opp,)
+    assert float(s["score"][0]) <= float(s["start_score"]) + 1e-12
+    assert bool(torch.isfinite(s["score"]).all())
+    scope = Scope(cfg)
+    for k in ("poker", "tool"):
+        assert bool(scope._valid(k, getattr(touches[0], k), r.poses[k].xzt).all())
+        assert r.touch_contacts[k].indices.shape == (3, cfg.n_opp, cfg.n_clp)
+    w = r.poses["tool"].weights
+    want = torch.softmax(SEARCH.spread * s["score"], -1)
+    assert torch.allclose(w, want, rtol=1e-12, atol=1e-15)
+    again = Scope(cfg).run_sequence(touches, seed=2)
+    assert torch.equal(again.poses["tool"].xzt, r.poses["tool"].xzt)
+    # the search changed the answer (it is not a no-op)
+    assert not torch.equal(s["xzt_tool"], r.poses["tool"].xzt)
+
+
+def test_search_score_is_the_joint_contact_model_of_every_touch(touches, searched):
+    """The kept pairs' scores equal the joint contact loss summed over the touches, computed
+    touch by touch on events whose Sigma_m carries the model-error floor."""
+    cfg, r = searched
+    s = cfg.search
+    total = torch.zeros(cfg.n_opp, dtype=D)
+    for ev in touches:
+        e2 = dataclasses.replace(ev)
+        for arm in ("poker", "tool"):
+            m = getattr(ev, arm)
+            m2 = dataclasses.replace(
+                m,
+                wrench_cov=losses.model_error_cov(
+                    m.wrench, m.wrench_cov, s.force_sigma, s.lever_sigma
+                ),
+            )
+            e2 = dataclasses.replace(e2, **{arm: m2})
+        T = {k: geo.se2_to_matrix(r.poses[k].xzt) @ r.nominal[k] for k in ("poker", "tool")}
+        j = losses.joint_contact(
+            e2, T["poker"], T["tool"], cfg.mu, cfg.n_f, s.gap_sigma, s.tangency_sigma
+        )["L_J"]
+        total = total + torch.diagonal(j)  # pair i = (poker i, tool i)
+    assert torch.allclose(r.search["score"], total, rtol=1e-9, atol=1e-9)
