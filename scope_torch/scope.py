@@ -797,18 +797,7 @@ class Scope:
             Tt = {k: T[k].unsqueeze(nb).expand(*B, K, n, 4, 4) for k in OBJECTS} if multi else T
             # 2. CPFGrasp for every pose particle of both objects (and every touch), in
             # lock-step in one call
-            bel = dict(
-                zip(
-                    OBJECTS,
-                    self.cpf.run_many(
-                        [getattr(ev, k) for k in OBJECTS],
-                        T_ee_obj=[Tt[k] for k in OBJECTS],
-                        generator=gen,
-                        check=False,
-                    ),
-                    strict=True,
-                )
-            )
+            bel = self._contacts(ev, Tt, gen)
             # 3. score all N_opp^2 pairs (on every touch, summed)
             L = self._pair_losses(ev, Tt["poker"], Tt["tool"], bel["poker"], bel["tool"], pen_set)
             S = pair_score(L, c)  # (*B, n, n), or (*B, K, n, n) per touch
@@ -833,14 +822,7 @@ class Scope:
                     L["approach_space"] = self._free_space(ev, Tt, approach, pen_set)
                     S = S + c.eta_approach * L["approach_space"]
             if self.prior is not None and c.eta_prior:
-                lp = {
-                    k: self.prior.log_prob(xzt[k], {"event": event, "object": k})
-                    .detach()
-                    .to(S)
-                    .clamp(min=-1e4)
-                    for k in OBJECTS
-                }
-                S = S - c.eta_prior * (lp["poker"][..., :, None] + lp["tool"][..., None, :])
+                S = S - c.eta_prior * self._log_prior(xzt, event, S)
             ip, jt, keptS = best_pairs(S, n)
             log_w = normalize_log_weights(c.spread * keptS)
             kept = {"poker": ip, "tool": jt}
@@ -903,18 +885,7 @@ class Scope:
             log_w = normalize_log_weights(c.search.spread * found.score)
             T = {k: geo.se2_to_matrix(final_xzt[k]) @ nominal[k] for k in OBJECTS}
             Tt = {k: T[k].unsqueeze(nb).expand(*B, K, n, 4, 4) for k in OBJECTS}
-            bel = dict(
-                zip(
-                    OBJECTS,
-                    self.cpf.run_many(
-                        [getattr(ev, k) for k in OBJECTS],
-                        T_ee_obj=[Tt[k] for k in OBJECTS],
-                        generator=gen,
-                        check=False,
-                    ),
-                    strict=True,
-                )
-            )
+            bel = self._contacts(ev, Tt, gen)
             last_bel = {k: _touch_belief(bel[k], K - 1, nb) for k in OBJECTS}
             ar = torch.arange(n, device=log_w.device).expand(*B, n)
             kept, refined = {"poker": ar, "tool": ar}, None
@@ -955,6 +926,33 @@ class Scope:
             touch_contacts=touch_contacts,
             search=search_info,
         )
+
+    def _contacts(
+        self, ev: ContactEvent, T: dict[str, torch.Tensor], gen: torch.Generator
+    ) -> dict[str, ContactBelief]:
+        """CPFGrasp for every pose hypothesis ``T[k]`` of both objects (and every touch), in
+        lock-step in one call."""
+        beliefs = self.cpf.run_many(
+            [getattr(ev, k) for k in OBJECTS],
+            T_ee_obj=[T[k] for k in OBJECTS],
+            generator=gen,
+            check=False,
+        )
+        return dict(zip(OBJECTS, beliefs, strict=True))
+
+    def _log_prior(
+        self, xzt: dict[str, torch.Tensor], event: ContactEvent, like: torch.Tensor
+    ) -> torch.Tensor:
+        """``log p(H_p) + log p(H_t)`` of the user's prior for every pair, ``(..., Np, Nt)``
+        (each floored at -1e4), in ``like``'s dtype."""
+        lp = {
+            k: self.prior.log_prob(xzt[k], {"event": event, "object": k})
+            .detach()
+            .to(like)
+            .clamp(min=-1e4)
+            for k in OBJECTS
+        }
+        return lp["poker"][..., :, None] + lp["tool"][..., None, :]
 
     def _search(
         self,
@@ -1001,14 +999,7 @@ class Scope:
             if any_miss:
                 S = S + c.eta_miss * self._free_space(ev, Tk, miss, pen_set)
             if self.prior is not None and c.eta_prior:
-                lp = {
-                    k: self.prior.log_prob(x, {"event": event0, "object": k})
-                    .detach()
-                    .to(S)
-                    .clamp(min=-1e4)
-                    for k, x in (("poker", xp), ("tool", xt))
-                }
-                S = S - c.eta_prior * (lp["poker"][..., :, None] + lp["tool"][..., None, :])
+                S = S - c.eta_prior * self._log_prior({"poker": xp, "tool": xt}, event0, S)
             ok = (
                 self._valid("poker", event0.poker, xp)[..., :, None]
                 & self._valid("tool", event0.tool, xt)[..., None, :]
