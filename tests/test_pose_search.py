@@ -240,7 +240,9 @@ def test_search_in_scope_is_monotone_valid_and_deterministic(touches, searched):
 
 def test_search_score_is_the_joint_contact_model_of_every_touch(touches, searched):
     """The kept pairs' scores equal the joint contact loss summed over the touches, computed
-    touch by touch on events whose Sigma_m carries the model-error floor."""
+    touch by touch on events whose Sigma_m carries the model-error floor. The search ran without
+    gradients (the fused cone fit), this with them (the eager solver): two code paths, which
+    agree to ~1e-13 on each fit (tests/test_fast.py), hence 1e-9 on sums of O(1-100)."""
     cfg, r = searched
     s = cfg.search
     total = torch.zeros(cfg.n_opp, dtype=D)
