@@ -56,6 +56,8 @@ class PoseSearchConfig:
         robust: None, or the scale ``c`` of a Cauchy loss on each touch's ``L_J``:
             ``c log(1 + L_J / c)`` (equal to ``L_J`` for small values, logarithmic beyond
             ``c``), so that one touch the model cannot explain does not outweigh the others.
+        min_hits: SCOPE runs the search only for the trials with at least this many touches
+            that hit; the others keep the filter's kept pairs.
         spread: the kept pairs' weights are ``exp(spread * S)`` (S is a sum of squared whitened
             residuals, so -0.5 is the Gaussian likelihood).
     """
@@ -70,6 +72,7 @@ class PoseSearchConfig:
     force_sigma: float = 0.05
     lever_sigma: float = 0.002
     robust: float | None = None
+    min_hits: int = 1
     spread: float = -0.5
 
     def size(self, keep: int) -> int:
@@ -77,7 +80,7 @@ class PoseSearchConfig:
         return self.n if self.n is not None else keep + self.fresh + 6
 
     def __post_init__(self) -> None:
-        for name in ("n", "iterations"):
+        for name in ("n", "iterations", "min_hits"):
             v = getattr(self, name)
             if name == "n" and v is None:
                 continue

@@ -397,7 +397,9 @@ class ScopeResult:
             for the kept pairs, batch ``(..., K, N_opp)`` (``contacts`` holds the last touch's);
             None for a single touch.
         search: when ``ScopeConfig.search`` ran: ``{"start_score" (...,): the best pair score
-            of the filter's kept pairs, "score" (..., N_opp): the found pairs' scores,
+            of the filter's kept pairs, "score" (..., N_opp): the found pairs' scores, "used"
+            (...,): the trials whose poses are the search's (the others, with fewer than
+            ``search.min_hits`` touches that hit, keep the filter's pairs and weights),
             "xzt_poker", "xzt_tool" (..., N_opp, 3): the filter's kept pairs before the search,
             "elapsed_s"}``; else None.
     """
@@ -873,16 +875,22 @@ class Scope:
         kept, log_w, bel, last_bel, T, refined = last
         final_xzt = {k: history[-1][f"xzt_{k}"] for k in OBJECTS}
         search_info = None
-        if K > 1 and c.search is not None and bool((hit_w > 0).any()):
+        use = None
+        if K > 1 and c.search is not None:
+            # the trials with enough touches that hit (one hit leaves the poses open)
+            use = (hit_w > 0).sum(nb) >= c.search.min_hits  # (*B,)
+        if use is not None and bool(use.any()):
             t_s = time.perf_counter()
             found = self._search(ev, event, miss, hit_w, nominal, pen_set, final_xzt, gen)
             search_info = {
                 "start_score": found.start_score,
                 "score": found.score,
+                "used": use,
                 **{f"xzt_{k}": final_xzt[k] for k in OBJECTS},
             }
-            final_xzt = found.xzt
-            log_w = normalize_log_weights(c.search.spread * found.score)
+            u = use[..., None]
+            final_xzt = {k: torch.where(u[..., None], found.xzt[k], final_xzt[k]) for k in OBJECTS}
+            log_w = torch.where(u, normalize_log_weights(c.search.spread * found.score), log_w)
             T = {k: geo.se2_to_matrix(final_xzt[k]) @ nominal[k] for k in OBJECTS}
             Tt = {k: T[k].unsqueeze(nb).expand(*B, K, n, 4, 4) for k in OBJECTS}
             bel = self._contacts(ev, Tt, gen)

@@ -263,3 +263,45 @@ def test_search_score_is_the_joint_contact_model_of_every_touch(touches, searche
         )["L_J"]
         total = total + torch.diagonal(j)  # pair i = (poker i, tool i)
     assert torch.allclose(r.search["score"], total, rtol=1e-9, atol=1e-9)
+
+
+def test_trials_with_too_few_hits_keep_the_filter_pairs(touches):
+    """min_hits: a batch of two trials, one with three hits and one whose later touches
+    missed; with min_hits=2 only the first is searched, the second keeps the filter's kept pairs
+    and weights exactly (a selection, no arithmetic)."""
+    from scope_torch.events import stack_events
+
+    def miss(event):
+        p = event.poker
+        axis = p.T_world_ee[:3, 2]
+        path = p.T_world_ee.expand(6, 4, 4).clone()
+        path[:, :3, 3] = (
+            p.T_world_ee[:3, 3] + torch.linspace(-0.03, 0.02, 6, dtype=D)[:, None] * axis
+        )
+        return dataclasses.replace(
+            event,
+            poker=dataclasses.replace(p, path=path, T_world_ee=path[-1], series=None),
+            miss=True,
+        )
+
+    def with_path(event):  # a hit's stroke (stacked with the misses' six poses): its stop pose
+        p = event.poker
+        path = p.T_world_ee.expand(6, 4, 4).clone()
+        return dataclasses.replace(event, poker=dataclasses.replace(p, path=path))
+
+    a = [with_path(t) for t in touches]
+    b = [a[0], miss(touches[1]), miss(touches[2])]
+    seq = [stack_events([x, y]) for x, y in zip(a, b, strict=True)]
+    cfg = ScopeConfig(**FAST, search=dataclasses.replace(SEARCH, min_hits=2))
+    r = Scope(cfg).run_sequence(seq, seed=1)
+    assert r.search["used"].tolist() == [True, False]
+    for k in ("poker", "tool"):
+        assert torch.equal(r.poses[k].xzt[1], r.search[f"xzt_{k}"][1])
+        assert not torch.equal(r.poses[k].xzt[0], r.search[f"xzt_{k}"][0])
+    # nobody has four hits: the search does not run at all
+    cfg4 = ScopeConfig(**FAST, search=dataclasses.replace(SEARCH, min_hits=4))
+    r4 = Scope(cfg4).run_sequence(touches, seed=1)
+    r0 = Scope(ScopeConfig(**FAST, search=None)).run_sequence(touches, seed=1)
+    assert r4.search is None
+    for k in ("poker", "tool"):
+        assert torch.equal(r4.poses[k].xzt, r0.poses[k].xzt)
