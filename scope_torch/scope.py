@@ -151,8 +151,8 @@ class ScopeConfig:
             24 tuning rigs the effect on E_agg after three touches was a trend within the noise
             (docs/multitouch.md); it costs about one trial's cost-table work per touch so far.
         search: several touches (not in the paper; on by default, None returns the filter's
-            kept pairs as before): after the pose iterations of a run with several touches (at
-            least one of which hit), a
+            kept pairs as before): after the pose iterations of a run with several touches,
+            for the trials with at least ``search.min_hits`` (1) touches that hit, a
             cross-entropy search over pose pairs on the joint contact model of every touch
             and the misses' free space (:mod:`scope_torch.pose_search`), started from the
             kept pairs; its ``N_opp`` best pairs become the result's poses (weights
