@@ -157,9 +157,9 @@ class ScopeConfig:
             and the misses' free space (:mod:`scope_torch.pose_search`), started from the
             kept pairs; its ``N_opp`` best pairs become the result's poses (weights
             ``exp(search.spread * S)``), with CPFGrasp's contacts re-fitted on them. A single
-            touch is never searched (the paper's SCOPE). On 24 tuning rigs it lowered E_agg
-            after three touches by 1.18 +- 0.43 (docs/multitouch.md, "The pose search over
-            all touches"); it costs about 0.3 s per trial and update on 2 cores.
+            touch is never searched (the paper's SCOPE). On 40 fresh rigs it lowered E_agg
+            after three info_gain touches by 0.95 +- 0.30, paired (docs/multitouch.md, "What
+            one more touch buys"); it costs about 0.2-0.3 s per trial and update on 2 cores.
     """
 
     n_clp: int = 20
