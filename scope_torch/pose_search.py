@@ -213,7 +213,7 @@ def search_pairs(
         for k in cand:
             base = torch.gather(arch_x[k], -2, pick[..., None].expand(*B, n_move, 3))
             eps = torch.randn(*B, n_move, 3, generator=generator, dtype=dt, device=dev)
-            half = box[k].to(dt)
+            half = box[k].to(dtype=dt, device=dev)
             moved = torch.maximum(torch.minimum(base + width * half * eps, half), -half)
             parts = [arch_x[k], moved] + ([draw(k, c.fresh)] if c.fresh else [])
             nxt[k] = torch.cat(parts, -2)

@@ -1003,7 +1003,8 @@ class Scope:
             )["L_J"]
             if s.robust is not None:
                 j = s.robust * torch.log1p(j / s.robust)
-            S = torch.where(hit[..., None, None], j, torch.zeros((), dtype=j.dtype)).sum(nb)
+            zero = torch.zeros((), dtype=j.dtype, device=j.device)
+            S = torch.where(hit[..., None, None], j, zero).sum(nb)
             if any_miss:
                 S = S + c.eta_miss * self._free_space(ev, Tk, miss, pen_set)
             if self.prior is not None and c.eta_prior:
@@ -1012,10 +1013,11 @@ class Scope:
                 self._valid("poker", event0.poker, xp)[..., :, None]
                 & self._valid("tool", event0.tool, xt)[..., None, :]
             )
-            return torch.where(ok, S, torch.full((), math.inf, dtype=S.dtype))
+            return torch.where(ok, S, torch.full((), math.inf, dtype=S.dtype, device=S.device))
 
         dtype = nominal["poker"].dtype
-        box = {k: torch.tensor(c.init_box[k], dtype=dtype) for k in OBJECTS}
+        dev = nominal["poker"].device
+        box = {k: torch.tensor(c.init_box[k], dtype=dtype, device=dev) for k in OBJECTS}
         with torch.no_grad():  # a discrete search: no graph (and the fused cone fits)
             return search_pairs(
                 score,

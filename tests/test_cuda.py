@@ -59,6 +59,6 @@ def test_box_prior_and_memory_run_on_cuda(events):
     assert x.device.type == "cuda"
     sc = Scope(cfg, prior=prior)
     first = sc.run_batch(ev, seed=0)
-    second = sc.run_batch(ev, seed=1, init=first)  # memory over two touches on the GPU
+    second = sc.run_batch(ev, seed=1, init=first)  # memory over two touches (and the pose search)
     _on(second, "cuda")
     assert len(second.events) == 2
