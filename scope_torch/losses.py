@@ -626,10 +626,9 @@ def model_error_cov(
     direction) and ``(lever_sigma |f|)^2`` on each torque axis (a lever-arm error in metres,
     i.e. a contact point that is ``lever_sigma`` off). ``wrench (..., 6)``, ``cov (..., 6, 6)``;
     returns ``(..., 6, 6)``, diagonal where ``cov`` is."""
-    if force_sigma < 0 or lever_sigma < 0:
-        raise ValueError(
-            f"model_error_cov needs force_sigma, lever_sigma >= 0, got {force_sigma}, {lever_sigma}"
-        )
+    for name, v in (("force_sigma", force_sigma), ("lever_sigma", lever_sigma)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"model_error_cov needs a finite {name} >= 0, got {v!r}")
     f = wrench[..., :3].norm(dim=-1, keepdim=True)  # (..., 1)
     add = torch.cat(
         (

@@ -109,25 +109,26 @@ def test_search_never_keeps_an_infinite_score():
 
 
 @pytest.mark.parametrize(
-    "kw",
+    "kw, field",
     [
-        dict(n=0),
-        dict(iterations=0),
-        dict(n=16, fresh=16),
-        dict(fresh=-1),
-        dict(step=0.0),
-        dict(half_life=float("nan")),
-        dict(gap_sigma=0.0),
-        dict(lever_sigma=-1e-3),
-        dict(spread=0.5),
-        dict(tangency_sigma=0.0),
-        dict(robust=0.0),
-        dict(n=2.5),
+        (dict(n=0), "n"),
+        (dict(n=2.5), "n"),
+        (dict(iterations=0), "iterations"),
+        (dict(min_hits=0), "min_hits"),
+        (dict(n=16, fresh=16), "fresh"),
+        (dict(fresh=-1), "fresh"),
+        (dict(step=0.0), "step"),
+        (dict(half_life=float("nan")), "half_life"),
+        (dict(gap_sigma=0.0), "gap_sigma"),
+        (dict(lever_sigma=-1e-3), "lever_sigma"),
+        (dict(force_sigma=float("inf")), "force_sigma"),
+        (dict(spread=0.5), "spread"),
+        (dict(tangency_sigma=0.0), "tangency_sigma"),
+        (dict(robust=0.0), "robust"),
     ],
 )
-def test_search_config_refuses_bad_values(kw):
-    name = next(iter(kw))
-    with pytest.raises(ValueError, match=name):
+def test_search_config_refuses_bad_values(kw, field):
+    with pytest.raises(ValueError, match=rf"PoseSearchConfig\.{field} "):
         PoseSearchConfig(**kw)
 
 
@@ -186,6 +187,8 @@ def test_model_error_cov_adds_the_floor_per_axis():
     )
     with pytest.raises(ValueError, match="lever_sigma"):
         losses.model_error_cov(w, cov, 0.05, -0.001)
+    with pytest.raises(ValueError, match="force_sigma"):
+        losses.model_error_cov(w, cov, float("nan"), 0.002)
 
 
 # ---------------------------------------------------------------------------------------------
