@@ -653,6 +653,7 @@ def joint_contact(
     gap_sigma: float,
     tangency_sigma: float | None = None,
     model_sigma: tuple[float, float] | None = None,
+    pairwise: bool = False,
 ) -> dict[str, torch.Tensor]:
     """One contact, from the geometry of a pose pair, explaining both arms' wrenches.
 
@@ -673,7 +674,12 @@ def joint_contact(
     outside it), a millimetre or so, while the poking arm's F/T sensor fixes the force's line
     of action to a fraction of that; without the floor one such touch outweighs all others.
 
-    Returns ``{"L_J", "gap", "tangency", "qp_tool", "qp_poker"}``, each ``(*B, Np, Nt)``.
+    ``pairwise=True`` scores only the pairs ``(T_poker[..., i], T_tool[..., i])`` (both
+    ``(*B, N, 4, 4)``), the same values as the diagonal of the full table at a ``1/N`` of the
+    work (the pose search's chains).
+
+    Returns ``{"L_J", "gap", "tangency", "qp_tool", "qp_poker"}``, each ``(*B, Np, Nt)``
+    (``(*B, N)`` with ``pairwise``).
     """
     from .cpf import measurement_weight
     from .nnls import FrictionCone
@@ -683,7 +689,23 @@ def joint_contact(
     lead = (*event.batch_shape, 1, 4, 4)
     T_wp = event.poker.T_world_ee.reshape(lead) @ T_poker  # (*B, Np, 4, 4)
     T_wt = event.tool.T_world_ee.reshape(lead) @ T_tool
-    T_rel = geo.invert(T_wt)[..., None, :, :, :] @ T_wp[..., :, None, :, :]  # poker -> tool
+    if pairwise:
+        if T_poker.shape != T_tool.shape:
+            raise ValueError(
+                "joint_contact(pairwise=True) needs T_poker and T_tool of one shape, got "
+                f"{tuple(T_poker.shape)} and {tuple(T_tool.shape)}"
+            )
+        T_rel = geo.invert(T_wt) @ T_wp  # poker -> tool, (*B, N, 4, 4)
+        Tt = T_tool
+        T_et = geo.invert(event.poker.T_world_ee).reshape(lead) @ T_wt  # tool -> poker E
+    else:
+        T_rel = geo.invert(T_wt)[..., None, :, :, :] @ T_wp[..., :, None, :, :]  # poker -> tool
+        Tt = T_tool[..., None, :, :, :]
+        T_et = (
+            geo.invert(event.poker.T_world_ee).reshape(lead)[..., None, :, :]
+            @ T_wt[..., None, :, :, :]
+        )  # tool frame -> poker E frame, (*B, 1, Nt, 4, 4)
+    pair = (1,) if pairwise else (1, 1)
     pts = torch.as_tensor(poker.surface_points).to(dt)
     with torch.no_grad():
         gap, i = tool.min_sdf(T_rel, pts, surface_clusters(poker, dt))
@@ -696,13 +718,9 @@ def joint_contact(
     n_p = (T_rel[..., :3, :3] @ n_po[..., None])[..., 0]
     tangency = (n + n_p).square().sum(-1)  # 0 when the normals are opposite; 4 when aligned
     # the tool arm: contact frame (z = the tool's outward normal) and point in its E frame
-    Tt = T_tool[..., None, :, :, :]
     R_t = Tt[..., :3, :3] @ geo.rotation_from_z(n)
     r_t = (Tt[..., :3, :3] @ c[..., None])[..., 0] + Tt[..., :3, 3]
     # the poker arm: the same world point, the reverse normal, in the poker's E frame
-    T_et = (
-        geo.invert(event.poker.T_world_ee).reshape(lead)[..., None, :, :] @ T_wt[..., None, :, :, :]
-    )  # tool frame -> poker E frame, (*B, 1, Nt, 4, 4)
     R_p = T_et[..., :3, :3] @ geo.rotation_from_z(-n)
     r_p = (T_et[..., :3, :3] @ c[..., None])[..., 0] + T_et[..., :3, 3]
     cone = FrictionCone(mu, n_f, dtype=dt, device=T_poker.device)
@@ -710,13 +728,13 @@ def joint_contact(
     out = {"gap": gap, "tangency": tangency}
     for k, R, r in (("qp_tool", R_t, r_t), ("qp_poker", R_p, r_p)):
         m = getattr(event, "tool" if k == "qp_tool" else "poker")
-        w = m.wrench.reshape(*m.wrench.shape[:b], 1, 1, 6)
+        w = m.wrench.reshape(*m.wrench.shape[:b], *pair, 6)
         cov = m.wrench_cov
         if model_sigma is not None:
             cov = model_error_cov(m.wrench, cov, *model_sigma)
         W = measurement_weight(cov)  # (..., 6) diagonal or (..., 6, 6) full
         tail = W.shape[b:]
-        W = W.reshape(*W.shape[:b], 1, 1, *tail).expand(*R.shape[:-2], *tail)
+        W = W.reshape(*W.shape[:b], *pair, *tail).expand(*R.shape[:-2], *tail)
         out[k] = _cone_costs(R, r, cone, w.expand(*R.shape[:-2], 6), W)
     out["L_J"] = out["qp_tool"] + out["qp_poker"] + (gap / gap_sigma).square()
     if tangency_sigma is not None:

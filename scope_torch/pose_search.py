@@ -23,6 +23,17 @@ moves of the archive's members whose width halves every ``half_life`` iterations
 ``n^2`` pairs of every trial in one tensor pass, and keeps the ``N_opp`` best pairs seen so far
 (the archive). Invalid grasps (:func:`~scope_torch.grasp.grasp_valid`) are never kept. Every
 tensor carries the trial batch; the only Python loop is over iterations.
+
+The archive is the best few pairs, not the belief: a few touches leave directions along which
+``S`` is nearly flat (the poker's turn about its tip sphere, a tool that slides along a face),
+and the best pairs sit anywhere along them. :func:`sample_chains` then draws from the posterior
+``p(H) ~ exp(spread * S(H))`` (uniform prior on the box, valid grasps only) with
+differential-evolution Markov chains started at the archive (ter Braak 2006: a chain moves by
+a multiple of the difference of two other chains, so the moves take the posterior's own shape,
+ridges included; a share of plain random-walk moves lets the population widen), one object's
+coordinates or both at a time. The posterior mean of the retained samples is the estimate: on
+a flat direction it sits mid-ridge, where the expected error is smallest, instead of wherever
+the best pair happened to land.
 """
 
 from __future__ import annotations
@@ -33,7 +44,9 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["PoseSearchConfig", "SearchResult", "search_pairs"]
+from .geometry import se2_weighted_mean
+
+__all__ = ["PoseSearchConfig", "SearchResult", "search_pairs", "ChainResult", "sample_chains"]
 
 
 @dataclass(frozen=True)
@@ -59,7 +72,13 @@ class PoseSearchConfig:
         min_hits: SCOPE runs the search only for the trials with at least this many touches
             that hit; the others keep the filter's kept pairs.
         spread: the kept pairs' weights are ``exp(spread * S)`` (S is a sum of squared whitened
-            residuals, so -0.5 is the Gaussian likelihood).
+            residuals, so -0.5 is the Gaussian likelihood); the chains' target density too.
+        chains: Markov chains per trial of the posterior stage (:func:`sample_chains`).
+        chain_steps: steps of each chain; the first half is burn-in, the second half's samples
+            give the posterior mean (the estimate) and spread. 0 turns the stage off.
+        chain_move: std of a random-walk move, as a fraction of ``ScopeConfig.init_box``.
+        chain_rw: share of the moves that are random-walk moves (the rest are
+            differential-evolution moves).
     """
 
     n: int | None = None
@@ -74,6 +93,10 @@ class PoseSearchConfig:
     robust: float | None = None
     min_hits: int = 1
     spread: float = -0.5
+    chains: int = 12
+    chain_steps: int = 400
+    chain_move: float = 0.06
+    chain_rw: float = 0.3
 
     def size(self, keep: int) -> int:
         """Hypotheses per object per iteration for an archive of ``keep`` pairs."""
@@ -86,12 +109,25 @@ class PoseSearchConfig:
                 continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"PoseSearchConfig.{name} must be an integer >= 1, got {v!r}")
+        for name, lo in (("chains", 3), ("chain_steps", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"PoseSearchConfig.{name} must be an integer >= {lo}, got {v!r}")
         f = self.fresh
         if isinstance(f, bool) or not isinstance(f, int) or f < 0:
             raise ValueError(f"PoseSearchConfig.fresh must be an integer >= 0, got {f!r}")
         if self.n is not None and f >= self.n:
             raise ValueError(f"PoseSearchConfig.fresh must be < n ({self.n}), got {f!r}")
-        for name in ("step", "half_life", "gap_sigma", "force_sigma", "lever_sigma", "spread"):
+        for name in (
+            "step",
+            "half_life",
+            "gap_sigma",
+            "force_sigma",
+            "lever_sigma",
+            "spread",
+            "chain_move",
+            "chain_rw",
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"PoseSearchConfig.{name} must be a finite number, got {v!r}")
@@ -102,6 +138,8 @@ class PoseSearchConfig:
             ("force_sigma", self.force_sigma >= 0, ">= 0"),
             ("lever_sigma", self.lever_sigma >= 0, ">= 0 (metres)"),
             ("spread", self.spread < 0, "< 0"),
+            ("chain_move", self.chain_move > 0, "> 0"),
+            ("chain_rw", 0 <= self.chain_rw <= 1, "in [0, 1]"),
         ):
             if not ok:
                 raise ValueError(
@@ -129,6 +167,21 @@ class SearchResult:
     xzt: dict[str, torch.Tensor]
     score: torch.Tensor
     start_score: torch.Tensor
+
+
+@dataclass
+class ChainResult:
+    """The posterior stage's output (:func:`sample_chains`): ``mean`` and ``sd = {"poker",
+    "tool"}: (*B, 3)``, the posterior mean (SE(2): the angle is the circular mean) and standard
+    deviation of the retained samples; ``xzt = {"poker", "tool"}: (*B, keep, 3)`` ``keep``
+    retained samples evenly spread over the chains and steps (equal weights) and ``score (*B,
+    keep)`` their S; ``acceptance (*B,)`` the share of accepted moves."""
+
+    mean: dict[str, torch.Tensor]
+    sd: dict[str, torch.Tensor]
+    xzt: dict[str, torch.Tensor]
+    score: torch.Tensor
+    acceptance: torch.Tensor
 
 
 ScoreFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -229,3 +282,110 @@ def _repeated(x: dict[str, torch.Tensor]) -> torch.Tensor:
     m = p.shape[-2]
     earlier = torch.ones(m, m, dtype=torch.bool, device=p.device).tril(-1)  # [j, i]: i < j
     return (eq & earlier).any(-1)
+
+
+def sample_chains(
+    score_pairs: ScoreFn,
+    start: dict[str, torch.Tensor],
+    start_score: torch.Tensor,
+    box: dict[str, torch.Tensor],
+    keep: int,
+    config: PoseSearchConfig,
+    generator: torch.Generator,
+) -> ChainResult:
+    """Differential-evolution Markov chains on ``exp(spread * S)`` over pose pairs (see the
+    module doc), batched over trials and chains.
+
+    Args:
+        score_pairs: ``score_pairs(xp (*B, m, 3), xt (*B, m, 3)) -> (*B, m)``: the score of each
+            pair ``(xp[..., i, :], xt[..., i, :])`` (``inf`` for invalid hypotheses).
+        start: ``{"poker", "tool"}: (*B, k, 3)`` pairs to start from (the search's archive);
+            ``start_score (*B, k)`` their scores. The chains start at pairs drawn by
+            ``exp(spread * S)`` among them.
+        box: ``{"poker", "tool"}: (3,)`` the prior box's half-widths: hypotheses outside it
+            have zero prior density, and the random-walk moves scale with it.
+        keep: retained samples returned in ``xzt``.
+        config: ``chains``, ``chain_steps`` (> 0), ``chain_move``, ``chain_rw``, ``spread``.
+        generator: all randomness.
+    """
+    c = config
+    xp0, xt0 = start["poker"], start["tool"]
+    B = tuple(xp0.shape[:-2])
+    M, steps = c.chains, c.chain_steps
+    if steps < 1:
+        raise ValueError("sample_chains needs config.chain_steps >= 1")
+    if keep < 1:
+        raise ValueError(f"keep must be >= 1, got {keep}")
+    if tuple(start_score.shape) != (*B, xp0.shape[-2]):
+        raise ValueError(
+            f"start_score must have shape {(*B, xp0.shape[-2])}, got {tuple(start_score.shape)}"
+        )
+    dt, dev = xp0.dtype, xp0.device
+    half = torch.cat((box["poker"], box["tool"])).to(dtype=dt, device=dev)  # (6,)
+
+    def rand(*shape: int) -> torch.Tensor:
+        return torch.rand(*B, *shape, generator=generator, dtype=dt, device=dev)
+
+    def pdf_score(z: torch.Tensor) -> torch.Tensor:
+        S = score_pairs(z[..., :3], z[..., 3:])
+        inside = (z.abs() <= half).all(-1)
+        return torch.where(inside, S, torch.full((), math.inf, dtype=S.dtype, device=dev))
+
+    # start: M pairs drawn from the archive by weight (the best pair is the likely start)
+    logit = c.spread * start_score
+    logit = torch.where(torch.isfinite(logit), logit, torch.full((), -1e30, dtype=dt, device=dev))
+    gumbel = -torch.log(-torch.log(rand(M, logit.shape[-1]).clamp_min(1e-300)))
+    pick = (logit[..., None, :] + gumbel).argmax(-1)  # (*B, M)
+    z = torch.cat(
+        (
+            torch.gather(xp0, -2, pick[..., None].expand(*B, M, 3)),
+            torch.gather(xt0, -2, pick[..., None].expand(*B, M, 3)),
+        ),
+        -1,
+    )  # (*B, M, 6)
+    cur = torch.gather(start_score, -1, pick)
+    # the coordinates a move changes: the poker's, the tool's, or both (a third each)
+    block = torch.tensor([[1, 1, 1, 0, 0, 0], [0, 0, 0, 1, 1, 1], [1] * 6], dtype=dt, device=dev)
+    gamma_d = 2.38 / math.sqrt(6.0)  # ter Braak's 2.38 / sqrt(2 d)
+    accepted = torch.zeros(B, dtype=dt, device=dev)
+    burn = steps // 2
+    retained: list[torch.Tensor] = []
+    scores: list[torch.Tensor] = []
+    for t in range(steps):
+        # differential evolution: z_i + gamma (z_a - z_b) over two other chains (random
+        # orders, so a == i or a == b only adds a null move); every 10th step gamma = 1
+        a = rand(M).argsort(-1)
+        b = rand(M).argsort(-1)
+        za = torch.gather(z, -2, a[..., None].expand(*B, M, 6))
+        zb = torch.gather(z, -2, b[..., None].expand(*B, M, 6))
+        gamma = 1.0 if t % 10 == 9 else gamma_d
+        jitter = 0.05 * c.chain_move * half
+        eps = torch.randn(*B, M, 6, generator=generator, dtype=dt, device=dev)
+        de = gamma * (za - zb) + jitter * eps
+        rw = c.chain_move * half * torch.randn(*B, M, 6, generator=generator, dtype=dt, device=dev)
+        step = torch.where(rand(M, 1) < c.chain_rw, rw, de)
+        which = torch.randint(3, (*B, M), generator=generator, device=dev)
+        prop = z + step * block[which]
+        new = pdf_score(prop)
+        log_u = torch.log(rand(M).clamp_min(1e-300))
+        acc = (log_u < c.spread * (new - cur)) & torch.isfinite(new)
+        z = torch.where(acc[..., None], prop, z)
+        cur = torch.where(acc, new, cur)
+        accepted = accepted + acc.to(dt).mean(-1)
+        if t >= burn:
+            retained.append(z)
+            scores.append(cur)
+    samples = torch.stack(retained, -3).flatten(-3, -2)  # (*B, R * M, 6), time-major
+    sc = torch.stack(scores, -2).flatten(-2, -1)
+    R = samples.shape[-2]
+    w = torch.full((*B, R), 1.0 / R, dtype=dt, device=dev)
+    mean, sd, xzt = {}, {}, {}
+    idx = torch.linspace(R - 1, 0, keep, device=dev).round().long()  # the last sample first
+    for k, sl in (("poker", slice(0, 3)), ("tool", slice(3, 6))):
+        x = samples[..., sl]
+        mean[k] = se2_weighted_mean(x, w)
+        dth = torch.remainder(x[..., 2] - mean[k][..., None, 2] + math.pi, 2 * math.pi) - math.pi
+        dev_k = torch.cat((x[..., :2] - mean[k][..., None, :2], dth[..., None]), -1)
+        sd[k] = dev_k.square().mean(-2).sqrt()
+        xzt[k] = x[..., idx, :]
+    return ChainResult(mean=mean, sd=sd, xzt=xzt, score=sc[..., idx], acceptance=accepted / steps)

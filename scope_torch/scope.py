@@ -41,7 +41,7 @@ from .losses import (
     point_clusters,
 )
 from .pose_prior import UniformBoxPrior
-from .pose_search import PoseSearchConfig, search_pairs
+from .pose_search import PoseSearchConfig, sample_chains, search_pairs
 from .refine import RefineConfig, refine_kept
 from .resample import low_variance_resample, normalize_log_weights
 
@@ -402,6 +402,11 @@ class ScopeResult:
             ``search.min_hits`` touches that hit, keep the filter's pairs and weights),
             "xzt_poker", "xzt_tool" (..., N_opp, 3): the filter's kept pairs before the search,
             "elapsed_s"}``; else None.
+        posterior: when the search's posterior chains ran (``search.chain_steps > 0``):
+            ``{"used" (...,) as in ``search``, "mean_poker", "mean_tool" (..., 3): the posterior
+            means (:meth:`estimate_xzt` returns them for the used trials), "sd_poker", "sd_tool"
+            (..., 3): the posterior standard deviations, "acceptance" (...,), "score" (...,
+            N_opp): S of the posterior samples kept as ``poses`` (equal weights)}``; else None.
     """
 
     poses: dict[str, PoseBelief]
@@ -415,10 +420,18 @@ class ScopeResult:
     events: list[ContactEvent] = field(default_factory=list)
     touch_contacts: dict[str, ContactBelief] | None = None
     search: dict[str, torch.Tensor] | None = None
+    posterior: dict[str, torch.Tensor] | None = None
 
     def estimate_xzt(self) -> dict[str, torch.Tensor]:
-        """Weighted SE(2) mean of each object's kept pose particles, ``(..., 3)``."""
-        return {k: se2_weighted_mean(p.xzt, p.weights) for k, p in self.poses.items()}
+        """Each object's estimated hand-plane pose, ``(..., 3)``: the weighted SE(2) mean of its
+        kept pose particles, or, for the trials whose several-touch search ran its posterior
+        chains (``posterior["used"]``), the posterior mean of the chains' samples."""
+        out = {k: se2_weighted_mean(p.xzt, p.weights) for k, p in self.poses.items()}
+        post = self.posterior
+        if post is not None:
+            u = post["used"][..., None]
+            out = {k: torch.where(u, post[f"mean_{k}"].to(v), v) for k, v in out.items()}
+        return out
 
     def estimate(self) -> dict[str, torch.Tensor]:
         """``{"poker": (..., 4, 4), "tool": (..., 4, 4)}``: estimated T_ee_obj of each object."""
@@ -875,22 +888,35 @@ class Scope:
         kept, log_w, bel, last_bel, T, refined = last
         final_xzt = {k: history[-1][f"xzt_{k}"] for k in OBJECTS}
         search_info = None
+        posterior = None
         use = None
         if K > 1 and c.search is not None:
             # the trials with enough touches that hit (one hit leaves the poses open)
             use = (hit_w > 0).sum(nb) >= c.search.min_hits  # (*B,)
         if use is not None and bool(use.any()):
             t_s = time.perf_counter()
-            found = self._search(ev, event, miss, hit_w, nominal, pen_set, final_xzt, gen)
+            found, chains = self._search(ev, event, miss, hit_w, nominal, pen_set, final_xzt, gen)
             search_info = {
                 "start_score": found.start_score,
                 "score": found.score,
                 "used": use,
                 **{f"xzt_{k}": final_xzt[k] for k in OBJECTS},
             }
+            if chains is not None:
+                posterior = {
+                    "used": use,
+                    "acceptance": chains.acceptance,
+                    **{f"mean_{k}": chains.mean[k] for k in OBJECTS},
+                    **{f"sd_{k}": chains.sd[k] for k in OBJECTS},
+                    "score": chains.score,
+                }
+            if chains is None:  # the archive's best pairs, weighted by exp(spread * S)
+                kept_xzt, kept_lw = found.xzt, normalize_log_weights(c.search.spread * found.score)
+            else:  # posterior samples, equally weighted: the belief the next touch is chosen by
+                kept_xzt, kept_lw = chains.xzt, torch.full_like(chains.score, -math.log(n))
             u = use[..., None]
-            final_xzt = {k: torch.where(u[..., None], found.xzt[k], final_xzt[k]) for k in OBJECTS}
-            log_w = torch.where(u, normalize_log_weights(c.search.spread * found.score), log_w)
+            final_xzt = {k: torch.where(u[..., None], kept_xzt[k], final_xzt[k]) for k in OBJECTS}
+            log_w = torch.where(u, kept_lw, log_w)
             T = {k: geo.se2_to_matrix(final_xzt[k]) @ nominal[k] for k in OBJECTS}
             Tt = {k: T[k].unsqueeze(nb).expand(*B, K, n, 4, 4) for k in OBJECTS}
             bel = self._contacts(ev, Tt, gen)
@@ -933,6 +959,7 @@ class Scope:
             events=list(touches),
             touch_contacts=touch_contacts,
             search=search_info,
+            posterior=posterior,
         )
 
     def _contacts(
@@ -949,10 +976,14 @@ class Scope:
         return dict(zip(OBJECTS, beliefs, strict=True))
 
     def _log_prior(
-        self, xzt: dict[str, torch.Tensor], event: ContactEvent, like: torch.Tensor
+        self,
+        xzt: dict[str, torch.Tensor],
+        event: ContactEvent,
+        like: torch.Tensor,
+        pairwise: bool = False,
     ) -> torch.Tensor:
         """``log p(H_p) + log p(H_t)`` of the user's prior for every pair, ``(..., Np, Nt)``
-        (each floored at -1e4), in ``like``'s dtype."""
+        (each floored at -1e4), in ``like``'s dtype; ``pairwise``: pairs ``i``, ``(..., N)``."""
         lp = {
             k: self.prior.log_prob(xzt[k], {"event": event, "object": k})
             .detach()
@@ -960,6 +991,8 @@ class Scope:
             .clamp(min=-1e4)
             for k in OBJECTS
         }
+        if pairwise:
+            return lp["poker"] + lp["tool"]
         return lp["poker"][..., :, None] + lp["tool"][..., None, :]
 
     def _search(
@@ -984,7 +1017,7 @@ class Scope:
         if any_miss and pen_set is None:
             pen_set = self._penetration_clusters(event0.poker.object, nominal["poker"].dtype)
 
-        def score(xp: torch.Tensor, xt: torch.Tensor) -> torch.Tensor:
+        def score(xp: torch.Tensor, xt: torch.Tensor, pairwise: bool = False) -> torch.Tensor:
             N = xp.shape[-2]
             T = {
                 "poker": geo.se2_to_matrix(xp) @ nominal["poker"],
@@ -1000,26 +1033,29 @@ class Scope:
                 s.gap_sigma,
                 s.tangency_sigma,
                 (s.force_sigma, s.lever_sigma),
+                pairwise=pairwise,
             )["L_J"]
             if s.robust is not None:
                 j = s.robust * torch.log1p(j / s.robust)
             zero = torch.zeros((), dtype=j.dtype, device=j.device)
-            S = torch.where(hit[..., None, None], j, zero).sum(nb)
+            h = hit[..., None] if pairwise else hit[..., None, None]
+            S = torch.where(h, j, zero).sum(nb)
             if any_miss:
-                S = S + c.eta_miss * self._free_space(ev, Tk, miss, pen_set)
+                S = S + c.eta_miss * self._free_space(ev, Tk, miss, pen_set, pairwise)
             if self.prior is not None and c.eta_prior:
-                S = S - c.eta_prior * self._log_prior({"poker": xp, "tool": xt}, event0, S)
-            ok = (
-                self._valid("poker", event0.poker, xp)[..., :, None]
-                & self._valid("tool", event0.tool, xt)[..., None, :]
-            )
+                S = S - c.eta_prior * self._log_prior(
+                    {"poker": xp, "tool": xt}, event0, S, pairwise
+                )
+            vp = self._valid("poker", event0.poker, xp)
+            vt = self._valid("tool", event0.tool, xt)
+            ok = vp & vt if pairwise else vp[..., :, None] & vt[..., None, :]
             return torch.where(ok, S, torch.full((), math.inf, dtype=S.dtype, device=S.device))
 
         dtype = nominal["poker"].dtype
         dev = nominal["poker"].device
         box = {k: torch.tensor(c.init_box[k], dtype=dtype, device=dev) for k in OBJECTS}
         with torch.no_grad():  # a discrete search: no graph (and the fused cone fits)
-            return search_pairs(
+            found = search_pairs(
                 score,
                 start,
                 lambda k, m: self._sample_init(k, event0, gen, dtype, m),
@@ -1028,6 +1064,18 @@ class Scope:
                 s,
                 gen,
             )
+            chains = None
+            if s.chain_steps > 0:
+                chains = sample_chains(
+                    lambda xp, xt: score(xp, xt, pairwise=True),
+                    found.xzt,
+                    found.score,
+                    box,
+                    c.n_opp,
+                    s,
+                    gen,
+                )
+        return found, chains
 
     def _free_space(
         self,
@@ -1035,20 +1083,25 @@ class Scope:
         T: dict[str, torch.Tensor],
         miss: torch.Tensor,
         pen_set: PointClusters | None,
+        pairwise: bool = False,
     ) -> torch.Tensor:
         """Free space of the missed pokes: for every pair, the poker surface area (mm^2) inside
         the tool (SDF < 0) summed over the poses of each missed stroke and over the misses,
-        ``(*B, N_opp, N_opp)``. ``ev`` has batch ``(*B, K)``, ``T[k]`` ``(*B, K, n, 4, 4)``."""
+        ``(*B, N_opp, N_opp)``. ``ev`` has batch ``(*B, K)``, ``T[k]`` ``(*B, K, n, 4, 4)``;
+        ``pairwise``: only the pairs ``(T["poker"][..., i], T["tool"][..., i])``, ``(*B, n)``."""
         path = ev.poker.path  # (*B, K, P, 4, 4) world hand poses along each stroke
         T_wp = path[..., :, None, :, :] @ T["poker"][..., None, :, :, :]  # (*B, K, P, n, 4, 4)
         T_wt = ev.tool.T_world_ee[..., None, :, :] @ T["tool"]  # (*B, K, n, 4, 4)
-        # poker frames in the tool's frame for every stroke pose and pair: (*B,K,P,np,nt,4,4)
-        T_rel = geo.invert(T_wt)[..., None, None, :, :, :] @ T_wp[..., :, :, None, :, :]
+        if pairwise:  # (*B, K, P, n, 4, 4)
+            T_rel = geo.invert(T_wt)[..., None, :, :, :] @ T_wp
+        else:  # poker frames in the tool's frame for every stroke pose and pair: (*B,K,P,np,nt,4,4)
+            T_rel = geo.invert(T_wt)[..., None, None, :, :, :] @ T_wp[..., :, :, None, :, :]
         if miss.dim() == path.dim() - 3:  # per touch: every pose of its stroke
             miss = miss[..., None].expand(path.shape[:-2])
-        mask = miss[..., None, None].expand(T_rel.shape[:-2])
+        mask = (miss[..., None] if pairwise else miss[..., None, None]).expand(T_rel.shape[:-2])
         area, _ = penetration_term(T_rel, pen_set, None, ev.tool.object, 0.0, 0.0, mask)
-        return area.sum(-3).sum(-3)  # over the stroke poses, then over the touches
+        d = 2 if pairwise else 3
+        return area.sum(-d).sum(-d)  # over the stroke poses, then over the touches
 
 
 def _log_evidence(b: ContactBelief, c: ScopeConfig) -> torch.Tensor:

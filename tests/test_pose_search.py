@@ -1,5 +1,7 @@
-"""The several-touch pose search: the CEM on constructed scores, the model-error floor, and the
-search inside SCOPE (monotone, valid, scored as the joint contact model says, off for one touch)."""
+"""The several-touch pose search: the CEM on constructed scores, the posterior chains on
+densities with a known mean and spread, the model-error floor, the pairwise scores against the
+full tables, and the search inside SCOPE (monotone, valid, scored as the joint contact model
+says, off for one touch)."""
 
 import dataclasses
 import math
@@ -9,7 +11,7 @@ import torch
 
 from scope_torch import geometry as geo
 from scope_torch import losses, sim
-from scope_torch.pose_search import PoseSearchConfig, search_pairs
+from scope_torch.pose_search import PoseSearchConfig, sample_chains, search_pairs
 from scope_torch.scope import Scope, ScopeConfig
 
 D = torch.float64
@@ -125,6 +127,11 @@ def test_search_never_keeps_an_infinite_score():
         (dict(spread=0.5), "spread"),
         (dict(tangency_sigma=0.0), "tangency_sigma"),
         (dict(robust=0.0), "robust"),
+        (dict(chains=2), "chains"),
+        (dict(chain_steps=-1), "chain_steps"),
+        (dict(chain_steps=1.5), "chain_steps"),
+        (dict(chain_move=0.0), "chain_move"),
+        (dict(chain_rw=1.5), "chain_rw"),
     ],
 )
 def test_search_config_refuses_bad_values(kw, field):
@@ -163,6 +170,97 @@ def test_scope_config_checks_the_search():
 
 
 # ---------------------------------------------------------------------------------------------
+# the posterior chains
+# ---------------------------------------------------------------------------------------------
+def _pair_gauss(mu, sigma):
+    """A pairwise score whose density exp(-S/2) is a Gaussian: mean mu, std sigma, (B, 6)."""
+
+    def score(xp, xt):
+        z = torch.cat((xp, xt), -1)
+        return ((z - mu[:, None]) / sigma).square().sum(-1)
+
+    return score
+
+
+def _chains(score, start, cfg, seed, box=BOX):
+    g = torch.Generator().manual_seed(seed)
+    s0 = score(start["poker"], start["tool"])
+    return sample_chains(score, start, s0, box, 10, cfg, g)
+
+
+def test_chains_recover_a_gaussian_posterior():
+    """Started in a tight cluster 3 sigma off, the chains' retained samples have the known mean
+    and standard deviation. Monte Carlo tolerances: 12 chains x 1000 retained steps, integrated
+    autocorrelation of a few tens of steps, so some hundreds of effective samples: the mean to
+    ~0.1 sigma, the std to ~10 %; asserted at 0.3 sigma and 25 % (box-scaled moves, 6 dims)."""
+    gen = torch.Generator().manual_seed(7)
+    half = torch.cat((BOX["poker"], BOX["tool"].to(D)))
+    mu = (2 * torch.rand(3, 6, generator=gen, dtype=D) - 1) * half * 0.4
+    sigma = half * 0.08  # well inside the box: the truncation is negligible
+    start = mu[:, None] + 3 * sigma + 0.01 * sigma * torch.randn(3, 5, 6, generator=gen, dtype=D)
+    start = {"poker": start[..., :3], "tool": start[..., 3:]}
+    cfg = PoseSearchConfig(chains=12, chain_steps=2000)
+    r = _chains(_pair_gauss(mu, sigma), start, cfg, 0)
+    mean = torch.cat((r.mean["poker"], r.mean["tool"]), -1)
+    sd = torch.cat((r.sd["poker"], r.sd["tool"]), -1)
+    assert float(((mean - mu) / sigma).abs().max()) < 0.3, (mean - mu) / sigma
+    assert float((sd / sigma - 1).abs().max()) < 0.25, sd / sigma
+    assert r.xzt["poker"].shape == (3, 10, 3) and r.score.shape == (3, 10)
+    want = _pair_gauss(mu, sigma)(r.xzt["poker"], r.xzt["tool"])
+    assert torch.allclose(r.score, want, rtol=1e-12, atol=1e-12)
+    assert bool(((r.acceptance > 0.05) & (r.acceptance < 0.9)).all()), r.acceptance
+
+
+def test_chains_spread_over_a_flat_score_and_avoid_infinite_scores():
+    """A score that is flat where finite: the posterior is uniform on the box minus the
+    excluded half (poker x > 0 scores inf). The chains, started at one point, spread to it:
+    uniform on [-h, 0] has mean -h/2 and std h/sqrt(12); uniform on [-h, h], 0 and h/sqrt(3).
+    Tolerances as above (flat: slower mixing), 0.15 h on means, 25 % on stds."""
+
+    def score(xp, xt):
+        bad = xp[..., 0] > 0
+        return torch.where(bad, torch.full((), math.inf, dtype=D), torch.zeros_like(xp[..., 0]))
+
+    start = {
+        "poker": torch.full((2, 3, 3), -1e-4, dtype=D),
+        "tool": torch.full((2, 3, 3), 1e-4, dtype=D),
+    }
+    r = _chains(score, start, PoseSearchConfig(chains=12, chain_steps=2000), 1)
+    hp, ht = BOX["poker"], BOX["tool"].to(D)
+    assert bool((r.xzt["poker"][..., 0] <= 0).all())
+    assert bool(torch.isfinite(r.score).all())
+    assert float((r.mean["poker"][:, 0] + hp[0] / 2).abs().max()) < 0.15 * float(hp[0])
+    assert float((r.sd["poker"][:, 0] / (hp[0] / math.sqrt(12)) - 1).abs().max()) < 0.25
+    for k, h in (("poker", hp), ("tool", ht)):
+        rest = slice(1, 3) if k == "poker" else slice(0, 3)
+        assert bool((r.mean[k][:, rest].abs() < 0.15 * h[rest]).all()), r.mean[k]
+        assert bool(((r.sd[k][:, rest] / (h[rest] / math.sqrt(3)) - 1).abs() < 0.25).all())
+        assert bool((r.xzt[k].abs() <= h + 1e-15).all())  # the box is the prior's support
+
+
+def test_chains_are_deterministic_and_refuse_bad_arguments():
+    gen = torch.Generator().manual_seed(3)
+    mu = torch.zeros(2, 6, dtype=D)
+    sigma = torch.cat((BOX["poker"], BOX["tool"].to(D))) * 0.1
+    start = {"poker": torch.zeros(2, 4, 3, dtype=D), "tool": torch.zeros(2, 4, 3, dtype=D)}
+    cfg = PoseSearchConfig(chain_steps=30)
+    a = _chains(_pair_gauss(mu, sigma), start, cfg, 5)
+    b = _chains(_pair_gauss(mu, sigma), start, cfg, 5)
+    c = _chains(_pair_gauss(mu, sigma), start, cfg, 6)
+    assert torch.equal(a.xzt["tool"], b.xzt["tool"]) and torch.equal(
+        a.mean["poker"], b.mean["poker"]
+    )
+    assert not torch.equal(a.xzt["tool"], c.xzt["tool"])
+    score = _pair_gauss(mu, sigma)
+    with pytest.raises(ValueError, match="chain_steps"):
+        sample_chains(score, start, torch.zeros(2, 4, dtype=D), BOX, 10, SEARCH, gen)
+    with pytest.raises(ValueError, match="start_score"):
+        sample_chains(score, start, torch.zeros(2, 3, dtype=D), BOX, 10, cfg, gen)
+    with pytest.raises(ValueError, match="keep"):
+        sample_chains(score, start, torch.zeros(2, 4, dtype=D), BOX, 0, cfg, gen)
+
+
+# ---------------------------------------------------------------------------------------------
 # the model-error floor
 # ---------------------------------------------------------------------------------------------
 def test_model_error_cov_adds_the_floor_per_axis():
@@ -195,7 +293,8 @@ def test_model_error_cov_adds_the_floor_per_axis():
 # inside SCOPE
 # ---------------------------------------------------------------------------------------------
 FAST = dict(n_os=4, n_cs=10)
-SEARCH = PoseSearchConfig(n=24, iterations=6, fresh=4)
+SEARCH = PoseSearchConfig(n=24, iterations=6, fresh=4, chain_steps=0)  # the archive alone
+CHAINS = dataclasses.replace(SEARCH, chain_steps=40)
 
 
 @pytest.fixture(scope="module")
@@ -308,3 +407,95 @@ def test_trials_with_too_few_hits_keep_the_filter_pairs(touches):
     assert r4.search is None
     for k in ("poker", "tool"):
         assert torch.equal(r4.poses[k].xzt, r0.poses[k].xzt)
+
+
+def test_pairwise_scores_are_the_diagonal_of_the_tables(touches):
+    """joint_contact(pairwise=True) and Scope._free_space(pairwise=True) score pair i = (poker
+    i, tool i): the diagonal of the full tables. The same per-pair arithmetic in another
+    broadcast layout, so agreement to rounding (1e-10 on values of O(1-1000))."""
+    from scope_torch.events import stack_events
+
+    gen = torch.Generator().manual_seed(9)
+    n = 6
+    xp = (2 * torch.rand(n, 3, generator=gen, dtype=D) - 1) * BOX["poker"] * 0.3
+    xt = (2 * torch.rand(n, 3, generator=gen, dtype=D) - 1) * BOX["tool"].to(D) * 0.3
+    ev = touches[0]
+    T = {
+        "poker": geo.se2_to_matrix(xp) @ ev.poker.object.T_ee_obj_nominal.to(D),
+        "tool": geo.se2_to_matrix(xt) @ ev.tool.object.T_ee_obj_nominal.to(D),
+    }
+    with torch.no_grad():
+        full = losses.joint_contact(ev, T["poker"], T["tool"], 0.5, 8, 1e-3, 0.3, (0.05, 2e-3))
+        pair = losses.joint_contact(
+            ev, T["poker"], T["tool"], 0.5, 8, 1e-3, 0.3, (0.05, 2e-3), pairwise=True
+        )
+    for k in ("L_J", "gap", "tangency", "qp_tool", "qp_poker"):
+        assert pair[k].shape == (n,)
+        assert torch.allclose(pair[k], torch.diagonal(full[k]), rtol=1e-10, atol=1e-10), k
+    with pytest.raises(ValueError, match="one shape"):
+        losses.joint_contact(ev, T["poker"][:3], T["tool"], 0.5, 8, 1e-3, pairwise=True)
+    # the misses' free space: a stroke through the tool region, poses near the truth
+    p = ev.poker
+    path = p.T_world_ee.expand(6, 4, 4).clone()
+    path[:, :3, 3] = (
+        p.T_world_ee[:3, 3]
+        + torch.linspace(-0.02, 0.01, 6, dtype=D)[:, None] * (p.T_world_ee[:3, 2])
+    )
+    missed = dataclasses.replace(ev, poker=dataclasses.replace(p, path=path), miss=True)
+    st = stack_events([missed, missed])  # two touches
+    scope = Scope(ScopeConfig(**FAST))
+    pen = scope._penetration_clusters(ev.poker.object, D)
+    Tk = {k: v.expand(2, n, 4, 4) for k, v in T.items()}
+    miss = torch.tensor([True, True])
+    with torch.no_grad():
+        f_full = scope._free_space(st, Tk, miss, pen)
+        f_pair = scope._free_space(st, Tk, miss, pen, pairwise=True)
+    assert f_pair.shape == (n,) and float(f_full.amax()) > 0  # some placement penetrates
+    assert torch.allclose(f_pair, torch.diagonal(f_full), rtol=1e-10, atol=1e-10)
+
+
+@pytest.fixture(scope="module")
+def chained(touches):
+    cfg = ScopeConfig(**FAST, search=CHAINS)
+    return cfg, Scope(cfg).run_sequence(touches, seed=2)
+
+
+def test_posterior_chains_in_scope(touches, chained, searched):
+    """With chains the kept pairs are posterior samples (equal weights, valid, scored as the
+    joint contact model says), the estimate is the chains' posterior mean, and it is
+    deterministic; without chains (SEARCH) there is no posterior and the estimate is the
+    weighted mean of the kept pairs."""
+    cfg, r = chained
+    post = r.posterior
+    assert post is not None and bool(post["used"])
+    n = cfg.n_opp
+    assert torch.allclose(r.poses["tool"].weights, torch.full((n,), 1.0 / n, dtype=D))
+    est = r.estimate_xzt()
+    for k in ("poker", "tool"):
+        assert torch.equal(est[k], post[f"mean_{k}"])
+        assert bool((post[f"sd_{k}"] > 0).all())
+        assert bool(Scope(cfg)._valid(k, getattr(touches[0], k), r.poses[k].xzt).all())
+    assert not torch.equal(r.poses["tool"].xzt, r.search["xzt_tool"])  # not the archive
+    # the samples' scores: the joint contact model of every touch (as for the archive below)
+    s = cfg.search
+    total = torch.zeros(n, dtype=D)
+    for ev in touches:
+        e2 = ev
+        for arm in ("poker", "tool"):
+            m = getattr(ev, arm)
+            cov = losses.model_error_cov(m.wrench, m.wrench_cov, s.force_sigma, s.lever_sigma)
+            e2 = dataclasses.replace(e2, **{arm: dataclasses.replace(m, wrench_cov=cov)})
+        T = {k: geo.se2_to_matrix(r.poses[k].xzt) @ r.nominal[k] for k in ("poker", "tool")}
+        j = losses.joint_contact(
+            e2, T["poker"], T["tool"], cfg.mu, cfg.n_f, s.gap_sigma, s.tangency_sigma
+        )["L_J"]
+        total = total + torch.diagonal(j)
+    assert torch.allclose(post["score"], total, rtol=1e-9, atol=1e-9)
+    again = Scope(cfg).run_sequence(touches, seed=2)
+    assert torch.equal(again.estimate_xzt()["tool"], est["tool"])
+    # without chains
+    _, r0 = searched
+    assert r0.posterior is None
+    e0 = r0.estimate_xzt()
+    want = geo.se2_weighted_mean(r0.poses["poker"].xzt, r0.poses["poker"].weights)
+    assert torch.equal(e0["poker"], want)
