@@ -68,3 +68,17 @@ def test_touches_cli_options_and_errors(tmp_path, capsys):
         ]
     )
     assert rc == 0 and json.loads(path.read_text())["touches"] == 1
+
+
+def test_touches_cli_chain_steps(tmp_path, capsys):
+    """--chain-steps reaches PoseSearchConfig (recorded in the options); bad values and the
+    combination with --no-search are refused before any rig is built."""
+    assert main(["eval", "touches", "--trials", "1", "--chain-steps", "-1"]) == 2
+    assert "--chain-steps must be >= 0" in capsys.readouterr().err
+    assert main(["eval", "touches", "--trials", "1", "--no-search", "--chain-steps", "5"]) == 2
+    assert "--chain-steps needs the search" in capsys.readouterr().err
+    path = tmp_path / "c.json"
+    args = ["eval", "touches", "--trials", "1", "--touches", "1", "--policy", "random"]
+    rc = main([*args, "--candidates", "4", "--quiet", "--chain-steps", "0", "--json", str(path)])
+    opts = json.loads(path.read_text())["options"]
+    assert rc == 0 and opts["chain_steps"] == 0 and opts["search"] is True

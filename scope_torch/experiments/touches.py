@@ -31,6 +31,7 @@ import torch
 from ..active import POLICIES, CandidateSet, select_touch
 from ..events import stack_events
 from ..metrics import pose_errors
+from ..pose_search import PoseSearchConfig
 from ..scope import Scope, ScopeConfig
 from .common import (
     add_common,
@@ -159,6 +160,11 @@ def run(
             policies=list(policies),
             plot_dir=plot_dir,
             search=(config or ScopeConfig()).search is not None,
+            chain_steps=(
+                (config or ScopeConfig()).search.chain_steps
+                if (config or ScopeConfig()).search is not None
+                else 0
+            ),
             threads=torch.get_num_threads(),
             rig_build_s=(time.perf_counter() - t0) / trials,
         ),
@@ -221,6 +227,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="without the several-touch pose search (ScopeConfig(search=None)): the pose "
         "particle filter's kept pairs are the result",
     )
+    s.add_argument(
+        "--chain-steps",
+        type=int,
+        default=None,
+        help="steps of the search's posterior chains (PoseSearchConfig.chain_steps; default "
+        f"{PoseSearchConfig().chain_steps}; 0: the search's best pairs are the result)",
+    )
     s.set_defaults(func=_cmd)
     return s
 
@@ -232,6 +245,15 @@ def _cmd(args: argparse.Namespace) -> int:
     bad = [p for p in policies if p not in POLICIES]
     if bad or not policies:
         raise CLIError(f"--policy: choose among {', '.join(POLICIES)}, got {args.policy!r}")
+    if args.chain_steps is not None and args.chain_steps < 0:
+        raise CLIError(f"--chain-steps must be >= 0, got {args.chain_steps}")
+    if args.no_search and args.chain_steps is not None:
+        raise CLIError("--chain-steps needs the search: drop --no-search")
+    config = None
+    if args.no_search:
+        config = ScopeConfig(search=None)
+    elif args.chain_steps is not None:
+        config = ScopeConfig(search=PoseSearchConfig(chain_steps=args.chain_steps))
     set_threads(args.threads)
     res = run(
         args.trials,
@@ -243,7 +265,7 @@ def _cmd(args: argparse.Namespace) -> int:
         candidates=args.candidates,
         plot_dir=args.plot,
         quiet=args.quiet,
-        config=ScopeConfig(search=None) if args.no_search else None,
+        config=config,
     )
     print(format(res))
     write_json(args.json, res)
