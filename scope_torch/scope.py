@@ -155,11 +155,17 @@ class ScopeConfig:
             for the trials with at least ``search.min_hits`` (1) touches that hit, a
             cross-entropy search over pose pairs on the joint contact model of every touch
             and the misses' free space (:mod:`scope_torch.pose_search`), started from the
-            kept pairs; its ``N_opp`` best pairs become the result's poses (weights
-            ``exp(search.spread * S)``), with CPFGrasp's contacts re-fitted on them. A single
-            touch is never searched (the paper's SCOPE). On 40 fresh rigs it lowered E_agg
-            after three info_gain touches by 0.95 +- 0.30, paired (docs/multitouch.md, "What
-            one more touch buys"); it costs about 0.2-0.3 s per trial and update on 2 cores.
+            kept pairs, then (``search.chain_steps`` > 0, the default) Markov chains on the
+            posterior ``exp(search.spread * S)`` from its best pairs: ``N_opp`` posterior
+            samples become the result's poses (equal weights; without the chains the search's
+            best pairs, weights ``exp(search.spread * S)``), with CPFGrasp's contacts re-fitted
+            on them, and the posterior mean is the estimate (:attr:`ScopeResult.posterior`).
+            A single touch is never searched (the paper's SCOPE). On 40 fresh rigs the search
+            lowered E_agg after three info_gain touches by 0.95 +- 0.30 (seeds 3000-3039), and
+            the chains by another 0.95 +- 0.34 (seeds 4000-4039), paired
+            (docs/multitouch.md, "What one more touch buys"). Cost on 2 cores: the search
+            about 0.2-0.3 s per trial and update, the chains about 1.3 s per update of one
+            trial and 0.35 s per trial in a batch of 40 (``chain_steps`` sets it).
     """
 
     n_clp: int = 20
