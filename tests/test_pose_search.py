@@ -499,3 +499,30 @@ def test_posterior_chains_in_scope(touches, chained, searched):
     e0 = r0.estimate_xzt()
     want = geo.se2_weighted_mean(r0.poses["poker"].xzt, r0.poses["poker"].weights)
     assert torch.equal(e0["poker"], want)
+
+
+def test_chains_with_a_learned_prior_term(touches):
+    """With a prior and eta_prior > 0 the chains score log p pairwise: equal to the diagonal of
+    the full prior table (the same network outputs, another layout), and a run completes with
+    finite posterior samples inside the prior's box."""
+    from scope_torch.priors import MDNConfig, MDNPrior
+
+    prior = MDNPrior(MDNConfig(n_components=3, hidden=16, layers=1), seed=3).to(D)
+    cfg = ScopeConfig(**FAST, eta_prior=0.1, search=dataclasses.replace(CHAINS, chain_steps=10))
+    scope = Scope(cfg, prior=prior)
+    gen = torch.Generator().manual_seed(4)
+    x = {
+        "poker": (2 * torch.rand(5, 3, generator=gen, dtype=D) - 1) * BOX["poker"] * 0.5,
+        "tool": (2 * torch.rand(5, 3, generator=gen, dtype=D) - 1) * BOX["tool"].to(D) * 0.5,
+    }
+    like = torch.zeros((), dtype=D)
+    with torch.no_grad():
+        full = scope._log_prior(x, touches[0], like)
+        pair = scope._log_prior(x, touches[0], like, pairwise=True)
+    assert full.shape == (5, 5) and pair.shape == (5,)
+    assert torch.allclose(pair, torch.diagonal(full), rtol=1e-12, atol=1e-12)
+    r = scope.run_sequence(touches, seed=3)
+    assert r.posterior is not None and bool(torch.isfinite(r.posterior["score"]).all())
+    for k in ("poker", "tool"):
+        half = torch.tensor(cfg.init_box[k], dtype=D)
+        assert bool((r.poses[k].xzt.abs() <= half + 1e-12).all())
