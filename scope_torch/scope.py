@@ -453,7 +453,8 @@ class ScopeResult:
         return (w[..., None] * mid).sum(-2)
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready summary: estimates, particles, weights, per-iteration losses."""
+        """A JSON-ready summary: estimates, particles, weights, per-iteration losses, and the
+        several-touch posterior (``"posterior"``, when its chains ran)."""
 
         def lst(t: torch.Tensor) -> Any:
             return t.detach().cpu().tolist()
@@ -472,6 +473,11 @@ class ScopeResult:
                 if k != "refine"
             },
             "elapsed_s": self.elapsed_s,
+            **(
+                {"posterior": {k: lst(v) for k, v in self.posterior.items()}}
+                if self.posterior is not None
+                else {}
+            ),
         }
 
 

@@ -4,6 +4,7 @@ full tables, and the search inside SCOPE (monotone, valid, scored as the joint c
 says, off for one touch)."""
 
 import dataclasses
+import json
 import math
 
 import pytest
@@ -493,6 +494,9 @@ def test_posterior_chains_in_scope(touches, chained, searched):
     assert torch.allclose(post["score"], total, rtol=1e-9, atol=1e-9)
     again = Scope(cfg).run_sequence(touches, seed=2)
     assert torch.equal(again.estimate_xzt()["tool"], est["tool"])
+    d = json.loads(json.dumps(r.to_dict()))
+    assert d["posterior"]["mean_tool"] == post["mean_tool"].tolist()
+    assert d["estimate_xzt"]["tool"] == est["tool"].tolist()
     # without chains
     _, r0 = searched
     assert r0.posterior is None
