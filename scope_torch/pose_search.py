@@ -352,8 +352,10 @@ def sample_chains(
     retained: list[torch.Tensor] = []
     scores: list[torch.Tensor] = []
     for t in range(steps):
-        # differential evolution: z_i + gamma (z_a - z_b) over two other chains (random
-        # orders, so a == i or a == b only adds a null move); every 10th step gamma = 1
+        # differential evolution: z_i + gamma (z_a - z_b) with a, b random orders of the
+        # chains (a or b may be i, or a == b: a shorter or null move; every chain moves at
+        # once, an approximation of ter Braak's one-at-a-time update that the tests check on
+        # densities of known mean and spread); every 10th step gamma = 1 (mode jumps)
         a = rand(M).argsort(-1)
         b = rand(M).argsort(-1)
         za = torch.gather(z, -2, a[..., None].expand(*B, M, 6))
