@@ -314,6 +314,11 @@ def sample_chains(
     M, steps = c.chains, c.chain_steps
     if steps < 1:
         raise ValueError("sample_chains needs config.chain_steps >= 1")
+    if xt0.shape != xp0.shape or xp0.shape[-1:] != (3,):
+        raise ValueError(
+            "start['poker'] and start['tool'] must both have shape (*B, k, 3), got "
+            f"{tuple(xp0.shape)} and {tuple(xt0.shape)}"
+        )
     if keep < 1:
         raise ValueError(f"keep must be >= 1, got {keep}")
     if tuple(start_score.shape) != (*B, xp0.shape[-2]):

@@ -164,9 +164,9 @@ class ScopeConfig:
             lowered E_agg after three info_gain touches by 0.95 +- 0.30 (seeds 3000-3039), and
             the chains by another 0.61 +- 0.22 over 80 rigs (seeds 4000-4039 and 5000-5039:
             0.95 +- 0.34 and 0.26 +- 0.26), paired (docs/multitouch.md, "What one more touch
-            buys"). Cost on 2 cores: the search
-            about 0.2-0.3 s per trial and update, the chains about 1.3 s per update of one
-            trial and 0.35 s per trial in a batch of 40 (``chain_steps`` sets it).
+            buys"). Cost on 2 cores: the search about 0.2-0.3 s per trial and update, the
+            chains about 1.4-1.6 s per update of one trial and 0.35 s per trial in a batch
+            of 40 (``chain_steps`` sets it).
     """
 
     n_clp: int = 20

@@ -259,6 +259,9 @@ def test_chains_are_deterministic_and_refuse_bad_arguments():
         sample_chains(score, start, torch.zeros(2, 3, dtype=D), BOX, 10, cfg, gen)
     with pytest.raises(ValueError, match="keep"):
         sample_chains(score, start, torch.zeros(2, 4, dtype=D), BOX, 0, cfg, gen)
+    bad = {"poker": start["poker"], "tool": start["tool"][:, :3]}
+    with pytest.raises(ValueError, match=r"\(\*B, k, 3\)"):
+        sample_chains(score, bad, torch.zeros(2, 4, dtype=D), BOX, 10, cfg, gen)
 
 
 # ---------------------------------------------------------------------------------------------
