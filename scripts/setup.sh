@@ -23,6 +23,17 @@ if [ "${#need[@]}" -gt 0 ]; then
   $sudo_ env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}"
 fi
 
+# Disk: the environment (CPU torch, open3d, the test oracle's pinocchio) takes about 3.5 GiB and
+# pip unpacks wheels beside it; say so plainly instead of failing inside pip with ENOSPC.
+need_kib=$((5 * 1024 * 1024))
+for d in . "${TMPDIR:-/tmp}"; do
+  free_kib=$(df -Pk "$d" | awk 'NR == 2 {print $4}')
+  if [ -n "$free_kib" ] && [ "$free_kib" -lt "$need_kib" ] && [ ! -x .venv/bin/python ]; then
+    echo "setup.sh: $(cd "$d" && pwd) has $((free_kib / 1024)) MiB free; a fresh .venv needs about 5 GiB" \
+         "(free some space, e.g. old clones or pip's cache, and rerun)" >&2
+    exit 1
+  fi
+done
 [ -x .venv/bin/python ] || python3 -m venv .venv
 # Every release comes from the lock (requirements.lock.txt, refreshed by scripts/update-lock),
 # used as a constraints file: a fresh machine installs exactly what CI tested.
