@@ -147,6 +147,10 @@ def _batch(result: Any) -> tuple[int, ...]:
     return tuple(result.events[-1].batch_shape)
 
 
+#: scores (nats) within this of the best candidate's are ties for :func:`select_touch`
+TIE_NATS = 1e-6
+
+
 def predict_touches(
     result: Any,
     candidates: Any,
@@ -190,6 +194,8 @@ def predict_touches(
         n_bisect=n_bisect,
         poker_points=_subset(poker.surface_points, poker_points, dtype),
         tool_points=_subset(tool.surface_points, tool_points, dtype),
+        indexed_detail=True,
+        reverse_margin=_reverse_margin(poker, tool, poker_points),
     )
     path, T_wt, d_w = path.to(dt), T_wt.to(dt), d_w.to(dt)
     sc.contact_point, sc.normal = sc.contact_point.to(dt), sc.normal.to(dt)
@@ -209,6 +215,26 @@ def predict_touches(
     )
     wr = torch.cat((w_tool, w_poker), -1) * sc.hit[..., None].to(dt)
     return TouchPrediction(sc.hit, wr, w / w.sum(-1, keepdim=True))
+
+
+def _reverse_margin(poker: Any, tool: Any, n: int | None) -> float:
+    """A forward gap (m) above which the stroke search may skip the reverse test (see
+    :func:`~scope_torch.sim.touch.stroke_contact`): the tested poker samples' coverage radius
+    of the poker's surface (the farthest of its dense samples from the subset, plus the dense
+    samples' own largest spacing) plus both SDFs' error bounds. Cached on the poker model."""
+    key = ("reverse_margin", n)
+    tables = getattr(poker, "derived_tables", None)
+    if isinstance(tables, dict) and key in tables:
+        h = tables[key]
+    else:
+        full = torch.as_tensor(poker.surface_points).detach().to(torch.float64).cpu()
+        sub = _subset(full, n, torch.float64)
+        nn = torch.cdist(full, full)
+        nn.fill_diagonal_(math.inf)
+        h = float(torch.cdist(full, sub).amin(-1).amax()) + float(nn.amin(-1).amax())
+        if isinstance(tables, dict):
+            tables[key] = h
+    return h + float(poker.sdf_error_bound) + float(tool.sdf_error_bound)
 
 
 def _subset(points: torch.Tensor, n: int | None, dtype: torch.dtype) -> torch.Tensor:
@@ -248,13 +274,18 @@ def _mixture_information(
     L = torch.linalg.cholesky(R)
     m = torch.linalg.solve_triangular(L[..., None, :, :], mu[..., None], upper=False)[..., 0]
     eps = torch.randn(n_samples, d, generator=gen, dtype=mu.dtype, device=mu.device)
-    u = m[..., :, None, :] + eps  # (..., n, S, d): whitened y for each true component i
-    # squared whitened distances to every component j: (..., n, S, n)
-    q = -0.5 * (u[..., :, :, None, :] - m[..., None, None, :, :]).square().sum(-1)
-    own = -0.5 * eps.square().sum(-1)  # log N(y; mu_i) up to the constant: (S,)
+    # with u = m_i + e: log N(u; m_i) - log N(u; m_j) = -0.5 |m_i - m_j|^2 - e.(m_i - m_j), so
+    # log N(y; mu_i) - log sum_j v_j N(y; mu_j) = -logsumexp_j(-0.5 D_ij - E_is + E_js + log v_j)
+    # with D_ij = |m_i - m_j|^2 and E_is = m_i . e_s: no (n, S, n, d) intermediate
+    D = (m[..., :, None, :] - m[..., None, :, :]).square().sum(-1)  # (..., n, n)
+    E = m @ eps.transpose(0, 1)  # (..., n, S)
     logv = torch.where(v > 0, v.clamp_min(1e-300).log(), torch.full_like(v, -math.inf))
-    mix = torch.logsumexp(q + logv[..., None, None, :], -1)  # (..., n, S)
-    per = (own - mix).mean(-1)  # (..., n)
+    arg = (
+        (-0.5 * D + logv[..., None, :])[..., :, None, :]  # (..., n, 1, n)
+        - E[..., :, :, None]  # (..., n, S, 1)
+        + E.transpose(-1, -2)[..., None, :, :]  # (..., 1, S, n)
+    )
+    per = -torch.logsumexp(arg, -1).mean(-1)  # (..., n)
     return (v * torch.where(v > 0, per, torch.zeros_like(per))).sum(-1)
 
 
@@ -316,9 +347,13 @@ def select_touch(
     **kw: Any,
 ) -> int | tuple[int, torch.Tensor]:
     """The index of the next touch among ``candidates`` (highest :func:`touch_scores`); with
-    ``return_scores=True`` also every candidate's score ``(K,)``. Ties go to the lower index.
-    For a batched result: a ``(B,)`` tensor of indices (and scores ``(B, K)``)."""
+    ``return_scores=True`` also every candidate's score ``(K,)``. Ties go to the lower index,
+    and scores within :data:`TIE_NATS` of the best count as tied: many candidates can reach
+    the belief's whole entropy (``log n`` nats, every pair told apart), and rounding (float32
+    stroke geometry, the order of a sum) must not pick among them. For a batched result: a
+    ``(B,)`` tensor of indices (and scores ``(B, K)``)."""
     s = touch_scores(result, candidates, policy=policy, seed=seed, **kw)
-    i = torch.argmax(s, -1)
+    best = s.amax(-1, keepdim=True)
+    i = torch.argmax((s >= best - TIE_NATS).to(torch.uint8), -1)  # the first near-best
     i = int(i) if i.dim() == 0 else i
     return (i, s) if return_scores else i

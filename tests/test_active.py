@@ -48,6 +48,36 @@ def test_mixture_information_against_nested_monte_carlo(sep):
     assert 0.0 <= float(ours[0]) <= float(-(v * np.log(v)).sum()) + 0.03  # <= H(i)
 
 
+def test_mixture_information_is_the_direct_formula():
+    """The estimator's algebra (whitened distances expanded, no (n, S, n, d) tensor) against
+    the formula written out: the same noise draws, log N(y; mu_i) - log sum_j v_j N(y; mu_j)
+    at y = mu_i + L e with the densities' full quadratic forms (scipy), averaged. The same
+    quantity in two arrangements of float64 arithmetic: 1e-10."""
+    g = torch.Generator().manual_seed(3)
+    n, d, S = 6, 12, 16
+    mu = 3 * torch.randn(2, n, d, generator=g, dtype=D)
+    v = torch.rand(2, n, generator=g, dtype=D)
+    v[0, :2] = 0.0  # components of weight zero
+    v = v / v.sum(-1, keepdim=True)
+    A = torch.randn(d, d, generator=g, dtype=D)
+    R = A @ A.T + 0.5 * torch.eye(d, dtype=D)
+    got = _mixture_information(mu, v, R, S, torch.Generator().manual_seed(7))
+    eps = torch.randn(S, d, generator=torch.Generator().manual_seed(7), dtype=D).numpy()
+    L = np.linalg.cholesky(R.numpy())
+    for b in range(2):
+        m, w = mu[b].numpy(), v[b].numpy()
+        total = 0.0
+        for i in np.flatnonzero(w > 0):
+            y = m[i] + eps @ L.T  # (S, d)
+            comp = np.stack(
+                [stats.multivariate_normal(m[k], R.numpy()).logpdf(y) for k in range(n)], -1
+            )
+            with np.errstate(divide="ignore"):
+                mix = logsumexp(comp + np.log(w), -1)
+            total += w[i] * float(np.mean(comp[:, i] - mix))
+        assert float(got[b]) == pytest.approx(total, rel=1e-10, abs=1e-10)
+
+
 def test_mixture_information_limits():
     R = torch.eye(3, dtype=D)
     gen = torch.Generator().manual_seed(0)
@@ -213,3 +243,21 @@ def test_info_gain_hit_prices_a_likely_miss():
     assert float(hits[0]) == pytest.approx(0.0, abs=1e-9)
     assert float(hits[1]) == pytest.approx(float(full[1]), abs=1e-12)
     assert float(hits[1]) > 0.5
+
+
+def test_select_touch_counts_near_equal_scores_as_ties(monkeypatch):
+    """Scores within TIE_NATS of the best are ties, and ties go to the lower index: many
+    candidates reach the belief's whole entropy, and rounding must not choose among them. A
+    clear winner (1e-3 nats ahead) still wins; batched rows are decided each on its own."""
+    import scope_torch.active as A
+
+    rows = torch.tensor(
+        [[1.0, math.log(10) - 4e-16, math.log(10), 0.5], [1.0, 2.0 - 1e-3, 2.0, 2.0 - 1e-9]],
+        dtype=D,
+    )
+    monkeypatch.setattr(A, "touch_scores", lambda *a, **k: rows)
+    i, s = A.select_touch(None, None, return_scores=True)
+    assert i.tolist() == [1, 2] and torch.equal(s, rows)
+    monkeypatch.setattr(A, "touch_scores", lambda *a, **k: rows[0])
+    assert A.select_touch(None, None) == 1
+    assert A.TIE_NATS == pytest.approx(1e-6)

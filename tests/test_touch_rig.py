@@ -261,6 +261,77 @@ def test_stroke_contact_batched_matches_brute_force(rig):
     assert float((c_te - c.target_ee[idx]).norm(dim=-1).max()) <= rig.config.target_tol
 
 
+def test_stroke_contact_fast_options_keep_every_hit_and_stop(rig):
+    """The prediction path's options (``indexed_detail``, ``reverse_margin``) against the
+    exhaustive search on the same strokes: every candidate under 40 pose pairs drawn from the
+    prior box (many miss, many hit), in float32 as predict_touches runs it. Hits and the
+    bisected stops are discrete decisions from the same gap values: equal. Contact points and
+    normals come from the same samples evaluated by the fused kernel or the eager SDF: within
+    float32 rounding of SDF values (1e-5 m; 1e-4 on unit normals)."""
+    from scope_torch.active import _reverse_margin, _subset
+
+    g = torch.Generator().manual_seed(4)
+    box = torch.tensor([0.01, 0.01, 0.5], dtype=torch.float64)
+    x = {k: (2 * torch.rand(40, 3, generator=g, dtype=torch.float64) - 1) * box for k in "pt"}
+    T_po = geo.se2_to_matrix(x["p"]) @ rig.poker.T_ee_obj_nominal
+    T_to = geo.se2_to_matrix(x["t"]) @ rig.tool.T_ee_obj_nominal
+    c = rig.candidates
+    f = torch.float32
+    args = (
+        rig.poker,
+        rig.tool,
+        c.T_world_ee_path[:, None].to(f),
+        T_po[None].to(f),
+        c.T_world_ee_tool.to(f),
+        T_to[None].to(f),
+    )
+    kw = dict(
+        substeps=2,
+        n_bisect=6,
+        poker_points=_subset(rig.poker.surface_points, 150, f),
+        tool_points=_subset(rig.tool.surface_points, 300, f),
+    )
+    full = stroke_contact(*args, **kw)
+    margin = _reverse_margin(rig.poker, rig.tool, 150)
+    fast = stroke_contact(*args, **kw, indexed_detail=True, reverse_margin=margin)
+    hit = full.hit
+    assert 0.2 < float(hit.double().mean()) < 0.9  # both outcomes are exercised
+    assert torch.equal(fast.hit, hit) and torch.equal(fast.s, full.s)
+    torch.testing.assert_close(fast.T_world_ee_stop, full.T_world_ee_stop, rtol=0, atol=0)
+    torch.testing.assert_close(fast.contact_point[hit], full.contact_point[hit], rtol=0, atol=1e-5)
+    torch.testing.assert_close(fast.normal[hit], full.normal[hit], rtol=0, atol=1e-4)
+
+
+def test_reverse_margin_bounds_the_reverse_test(rig):
+    """The margin's claim: a forward gap (the tested poker samples in the tool's SDF) above it
+    means no tool sample is inside the poker. Checked on 4000 placements of the poker near the
+    tool (random turns, offsets up to 2 cm from a contact); among them are placements that only
+    the reverse test finds in contact (forward gap > 0, reverse <= 0), so the bound is tested
+    where it matters, and their forward gaps stay below the margin."""
+    from scope_torch.active import _reverse_margin, _subset
+    from scope_torch.sim._common import axis_angle
+
+    g = torch.Generator().manual_seed(2)
+    n = 4000
+    pp = _subset(rig.poker.surface_points, 150, torch.float64)
+    tp = _subset(rig.tool.surface_points, 300, torch.float64)
+    # the poker's tip on a random tool surface sample, then a random turn and offset
+    j = torch.randint(tp.shape[0], (n,), generator=g)
+    tip = torch.as_tensor(rig.poker.surface_points, dtype=torch.float64)
+    apex = tip[tip[:, 2].argmax()]
+    R = axis_angle(torch.randn(n, 3, generator=g, dtype=torch.float64) * 1.2)
+    off = (2 * torch.rand(n, 3, generator=g, dtype=torch.float64) - 1) * 0.02
+    p = tp[j] + off - (R @ apex[:, None])[..., 0]
+    T = geo.make_transform(R, p)  # poker -> tool frame
+    fwd, _ = rig.tool.min_sdf(T, pp)
+    rev, _ = rig.poker.min_sdf(geo.invert(T), tp)
+    margin = _reverse_margin(rig.poker, rig.tool, 150)
+    only_rev = (fwd > 0) & (rev <= 0)
+    assert int(only_rev.sum()) > 0
+    assert bool((rev[fwd > margin] > 0).all())
+    assert float(fwd[only_rev].max()) < margin
+
+
 def test_interpolate_path_ends_and_midpoints(rig):
     path = rig.candidates.T_world_ee_path[0]
     P = path.shape[0]

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import torch
 
 from .. import geometry as geo
-from ..losses import PointClusters
+from ..losses import PointClusters, cached_clusters
 from ._common import axis_angle
 
 __all__ = ["StrokeContact", "stroke_contact", "interpolate_path", "push_direction"]
@@ -98,29 +98,60 @@ def interpolate_path(path: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     return _interp(A, B, u)
 
 
+def _clusters(obj, points: torch.Tensor) -> PointClusters:
+    """The point clusters of ``points``, kept on the object model per point set (a stroke
+    search of many candidates reuses the same surface samples call after call)."""
+    pts = points.detach().cpu().contiguous()
+    key = ("stroke_clusters", pts.dtype, tuple(pts.shape), hash(pts.numpy().tobytes()))
+    return cached_clusters(obj, key, lambda: PointClusters(pts))
+
+
 class _Gap:
     """Signed gap between the poker (placed by hand poses) and the fixed tool."""
 
-    def __init__(self, poker, tool, T_to_w, T_pe_po, both_ways, poker_points, tool_points):
+    def __init__(
+        self,
+        poker,
+        tool,
+        T_to_w,
+        T_pe_po,
+        both_ways,
+        poker_points,
+        tool_points,
+        indexed=False,
+        reverse_margin=None,
+    ):
         self.poker, self.tool = poker, tool
+        self.indexed = indexed
+        self.reverse_margin = reverse_margin
         self.T_to_w, self.T_pe_po = T_to_w, T_pe_po
         self.both = both_ways
         dt = T_to_w.dtype
         self.pp = (poker.surface_points if poker_points is None else poker_points).to(dt)
         self.tp = (tool.surface_points if tool_points is None else tool_points).to(dt)
         # 1 cm clusters of each point set: the fused gap search skips the far ones exactly
-        self.pp_clusters = PointClusters(self.pp.detach().cpu())
-        self.tp_clusters = PointClusters(self.tp.detach().cpu()) if both_ways else None
+        self.pp_clusters = _clusters(poker, self.pp)
+        self.tp_clusters = _clusters(tool, self.tp) if both_ways else None
 
     def __call__(self, T_w_pe: torch.Tensor, detail: bool = False):
         """``T_w_pe (..., M, 4, 4)`` -> gap ``(..., M)`` (and the contact details)."""
         T_to_po = self.T_to_w[..., None, :, :] @ T_w_pe @ self.T_pe_po[..., None, :, :]
         if not detail:  # the search: only the smallest gap per pose (a fused query on the CPU)
             gap, _ = self.tool.min_sdf(T_to_po, self.pp, self.pp_clusters)
-            if self.both:
+            if not self.both:
+                return gap
+            if self.reverse_margin is None:
                 rev, _ = self.poker.min_sdf(geo.invert(T_to_po), self.tp, self.tp_clusters)
-                gap = torch.minimum(gap, rev)
+                return torch.minimum(gap, rev)
+            # the reverse test only where it can change the hit: a forward gap above the
+            # margin means the surfaces are apart, so no tool sample is inside the poker
+            near = gap <= self.reverse_margin
+            rev, _ = self.poker.min_sdf(geo.invert(T_to_po[near]), self.tp, self.tp_clusters)
+            gap = gap.clone()
+            gap[near] = torch.minimum(gap[near], rev)
             return gap
+        if self.indexed:
+            return self._indexed_detail(T_to_po)
         pf = geo.transform_points(T_to_po, self.pp)  # (..., M, Np, 3) tool frame
         df, gf = self.tool.sdf(pf, compute_grad=detail)
         gap_f, i_f = df.min(-1)
@@ -153,6 +184,32 @@ class _Gap:
         rev = (gap_r < gap_f)[..., None]
         return gap, torch.where(rev, c_r, c_f), torch.where(rev, n_r, n_f2), T_to_po
 
+    def _indexed_detail(self, T_to_po: torch.Tensor):
+        """The contact details from the fused search's deepest samples: SDF values and
+        gradients at those samples only, not at every sample of every pose."""
+
+        def at(T: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+            return (T[..., :3, :3] @ pts[..., None])[..., 0] + T[..., :3, 3]
+
+        _, i_f = self.tool.min_sdf(T_to_po, self.pp, self.pp_clusters)
+        p = at(T_to_po, self.pp[i_f])  # (..., M, 3) tool frame
+        gap_f, g = self.tool.sdf(p, compute_grad=True)
+        n_f = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        c_f = p - gap_f[..., None] * n_f
+        n_f2 = self.tool.sdf(c_f, compute_grad=True)[1]
+        n_f2 = n_f2 / n_f2.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        if not self.both:
+            return gap_f, c_f, n_f2, T_to_po
+        T_po_to = geo.invert(T_to_po)
+        _, i_r = self.poker.min_sdf(T_po_to, self.tp, self.tp_clusters)
+        c_r = self.tp[i_r]  # on the tool's surface
+        gap_r, g_r = self.poker.sdf(at(T_po_to, c_r), compute_grad=True)
+        g_r = (T_to_po[..., :3, :3] @ g_r[..., None])[..., 0]
+        n_r = -g_r / g_r.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        rev = (gap_r < gap_f)[..., None]
+        gap = torch.minimum(gap_f, gap_r)
+        return gap, torch.where(rev, c_r, c_f), torch.where(rev, n_r, n_f2), T_to_po
+
 
 def stroke_contact(
     poker,
@@ -166,6 +223,8 @@ def stroke_contact(
     both_ways: bool = True,
     poker_points: torch.Tensor | None = None,
     tool_points: torch.Tensor | None = None,
+    indexed_detail: bool = False,
+    reverse_margin: float | None = None,
 ) -> StrokeContact:
     """Where the poker, moved along a commanded path of the poking hand, first meets the tool.
 
@@ -184,6 +243,18 @@ def stroke_contact(
         both_ways: also test the tool's samples against the poker's SDF.
         poker_points, tool_points: the surface samples to test (default: all of each
             object's ``surface_points``; a subset trades accuracy for speed).
+        indexed_detail: find the contact's samples with the fused gap search
+            (:meth:`~scope_torch.objects.ObjectModel.min_sdf`) and evaluate SDF gradients at
+            those samples only, instead of at every sample: the same contact but where two
+            samples tie for the minimum within rounding, at a fraction of the cost (what
+            :func:`~scope_torch.active.predict_touches` uses; the rig's own touches use the
+            exhaustive pass).
+        reverse_margin: with ``both_ways``, test the tool's samples only at the stroke
+            positions whose forward gap (the poker's samples in the tool) is at most this (m);
+            elsewhere the gap is the forward one. It leaves every hit and stop unchanged when
+            it is at least the poker samples' coverage radius of its surface plus both SDFs'
+            error bounds (a forward gap above that means the surfaces are apart); a miss's
+            closest approach may then read a little larger. None: the reverse test everywhere.
     Returns:
         :class:`StrokeContact` with the batch shape of the broadcast inputs. A stroke already
         in contact at its first pose stops there (``s = 0``).
@@ -215,7 +286,17 @@ def stroke_contact(
     T_w_to = (T_world_ee_tool @ T_ee_obj_tool).expand(*lead, 4, 4)
     T_to_w = geo.invert(T_w_to)
     dt = path.dtype
-    gap_fn = _Gap(poker, tool, T_to_w, T_pe_po, both_ways, poker_points, tool_points)
+    gap_fn = _Gap(
+        poker,
+        tool,
+        T_to_w,
+        T_pe_po,
+        both_ways,
+        poker_points,
+        tool_points,
+        indexed_detail,
+        reverse_margin,
+    )
 
     # 1. the sampled stroke: one batched query over all positions
     n = int(substeps)
@@ -226,8 +307,9 @@ def stroke_contact(
         )
     )  # (M,)
     M = s_grid.numel()
-    poses = interpolate_path(path[..., None, :, :, :], s_grid.expand(*lead, M))
-    gap = gap_fn(poses)  # (..., M)
+    # (the path's own batch dims: strokes shared by several placements are interpolated once)
+    poses = interpolate_path(T_world_ee_path[..., None, :, :, :], s_grid)
+    gap = gap_fn(poses).expand(*lead, M)  # (..., M)
     inside = gap <= 0
     hit = inside.any(-1)
     last = torch.full(hit.shape, M - 1, dtype=torch.long)
