@@ -300,6 +300,9 @@ def test_stroke_contact_fast_options_keep_every_hit_and_stop(rig):
     torch.testing.assert_close(fast.T_world_ee_stop, full.T_world_ee_stop, rtol=0, atol=0)
     torch.testing.assert_close(fast.contact_point[hit], full.contact_point[hit], rtol=0, atol=1e-5)
     torch.testing.assert_close(fast.normal[hit], full.normal[hit], rtol=0, atol=1e-4)
+    for bad in (-1e-3, float("nan"), True):
+        with pytest.raises(ValueError, match="reverse_margin must be None or a finite number"):
+            stroke_contact(*args, **kw, reverse_margin=bad)
 
 
 def test_reverse_margin_bounds_the_reverse_test(rig):

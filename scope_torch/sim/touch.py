@@ -17,6 +17,7 @@ then the first crossing is refined by bisection.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -268,6 +269,15 @@ def stroke_contact(
         raise ValueError(f"T_world_ee_path needs at least 2 poses, got P = {P}")
     if int(substeps) < 1 or int(n_bisect) < 0:
         raise ValueError("substeps must be >= 1 and n_bisect >= 0")
+    if reverse_margin is not None and not (
+        isinstance(reverse_margin, (int, float))
+        and not isinstance(reverse_margin, bool)
+        and math.isfinite(reverse_margin)
+        and reverse_margin >= 0
+    ):
+        raise ValueError(
+            f"reverse_margin must be None or a finite number >= 0 (m), got {reverse_margin!r}"
+        )
     for name, T in (
         ("T_ee_obj_poker", T_ee_obj_poker),
         ("T_world_ee_tool", T_world_ee_tool),
