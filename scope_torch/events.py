@@ -333,7 +333,9 @@ def stack_events(events: list[ContactEvent], dim: int = 0) -> ContactEvent:
     dimension at ``dim`` (default 0, leading; ``dim=len(batch_shape)`` puts it after the
     events' own batch dimensions, e.g. trials x touches). Raw ``series`` are not carried, nor
     optional fields (``q``, ``tau_ext``, ``path``, ``gripper_width`` of an arm without object)
-    that some event lacks, nor strokes (``path``) of different lengths."""
+    that some event lacks, nor strokes (``path``) of different lengths. ``info``: the entries
+    that every event shares, and, where the events' infos differ, ``"events"``: each event's
+    remaining entries, in order (one event's metadata is not the batch's)."""
     if not events:
         raise ValueError("stack_events needs at least one event")
     shape = events[0].batch_shape
@@ -380,9 +382,27 @@ def stack_events(events: list[ContactEvent], dim: int = 0) -> ContactEvent:
         stack_arm([e.poker for e in events]),
         stack_arm([e.tool for e in events]),
         truth,
-        dict(events[0].info),
+        _merge_infos([e.info for e in events]),
         torch.stack([torch.as_tensor(e.miss).expand(shape) for e in events], dim),
     )
+
+
+def _same(a: Any, b: Any) -> bool:
+    try:
+        return bool(a == b)
+    except Exception:  # noqa: BLE001 - tensors, arrays: compare as JSON text instead
+        return json.dumps(a, default=str) == json.dumps(b, default=str)
+
+
+def _merge_infos(infos: list[dict]) -> dict:
+    """The entries every info shares; the rest per event under ``"events"`` (none if equal)."""
+    first = infos[0]
+    shared = {
+        k: v for k, v in first.items() if all(k in i and _same(i[k], v) for i in infos[1:])
+    }
+    if all(set(i) == set(shared) for i in infos):
+        return dict(shared)
+    return {**shared, "events": [{k: v for k, v in i.items() if k not in shared} for i in infos]}
 
 
 def _object_ref(obj: Any) -> str:

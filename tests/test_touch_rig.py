@@ -200,6 +200,15 @@ def test_events_stack(touches):
     batch = stack_events(touches[:4])
     assert batch.miss.shape == (4,)
     assert batch.poker.path.shape[:2] == (4, touches[0].poker.path.shape[0])
+    # the info: what the four share at the top, each touch's own entries in order (not the
+    # first touch's metadata for all); events with one info keep it as it is
+    info = batch.info
+    assert info["seed"] == touches[0].info["seed"] and "candidate" not in info
+    assert [e["candidate"] for e in info["events"]] == [t.info["candidate"] for t in touches[:4]]
+    for e, t in zip(info["events"], touches[:4], strict=True):
+        assert {**{k: v for k, v in info.items() if k != "events"}, **e} == t.info
+    same = stack_events([touches[0], touches[0]])
+    assert same.info == touches[0].info and "events" not in same.info
 
 
 def test_bad_input(rig):
