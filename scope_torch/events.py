@@ -397,9 +397,7 @@ def _same(a: Any, b: Any) -> bool:
 def _merge_infos(infos: list[dict]) -> dict:
     """The entries every info shares; the rest per event under ``"events"`` (none if equal)."""
     first = infos[0]
-    shared = {
-        k: v for k, v in first.items() if all(k in i and _same(i[k], v) for i in infos[1:])
-    }
+    shared = {k: v for k, v in first.items() if all(k in i and _same(i[k], v) for i in infos[1:])}
     if all(set(i) == set(shared) for i in infos):
         return dict(shared)
     return {**shared, "events": [{k: v for k, v in i.items() if k not in shared} for i in infos]}
