@@ -227,11 +227,13 @@ def _reverse_margin(poker: Any, tool: Any, n: int | None) -> float:
     if isinstance(tables, dict) and key in tables:
         h = tables[key]
     else:
-        full = torch.as_tensor(poker.surface_points).detach().to(torch.float64).cpu()
-        sub = _subset(full, n, torch.float64)
-        nn = torch.cdist(full, full)
-        nn.fill_diagonal_(math.inf)
-        h = float(torch.cdist(full, sub).amin(-1).amax()) + float(nn.amin(-1).amax())
+        from scipy.spatial import cKDTree
+
+        # nearest-neighbour queries (a k-d tree): no (N, N) distance matrix for a dense mesh
+        full = torch.as_tensor(poker.surface_points).detach().to(torch.float64).cpu().numpy()
+        sub = _subset(torch.from_numpy(full), n, torch.float64).numpy()
+        spacing = cKDTree(full).query(full, k=2)[0][:, 1].max()  # nearest other sample
+        h = float(cKDTree(sub).query(full)[0].max()) + float(spacing)
         if isinstance(tables, dict):
             tables[key] = h
     return h + float(poker.sdf_error_bound) + float(tool.sdf_error_bound)
