@@ -4,12 +4,12 @@ SCOPE's belief after some touches is a weighted set of pose pairs ``theta_i = (H
 H_tool)_i`` with weights ``w_i`` (:attr:`ScopeResult.poses`). A candidate poke ``c`` (a
 commanded stroke of the poking hand, see :class:`scope_torch.sim.TouchRig`) would produce under
 pair ``i`` an outcome that the geometry predicts exactly, up to sensor noise
-(:func:`scope_torch.sim.touch.stroke_contact`, batched over candidates x pairs):
+(:func:`scope_torch.stroke.stroke_contact`, batched over candidates x pairs):
 
 * ``h_ci``: hit or miss (the poker meets the tool along the stroke or not);
 * for a hit, the unit-force wrench pair ``mu_ci`` (12,): the force direction of the push
   (the approach projected into the friction cone of the contact normal,
-  :func:`~scope_torch.sim.touch.push_direction`) and its moments, felt by the tool arm at its
+  :func:`~scope_torch.stroke.push_direction`) and its moments, felt by the tool arm at its
   hand and, opposite, by the poking arm at its hand, each in its own E frame. Units of force
   per newton: the estimator's fit is scale-free in the force magnitude (the NNLS weights are
   free), so only the wrench's shape carries pose information; the noise is the calibrated
@@ -162,7 +162,7 @@ def predict_touches(
     dtype: torch.dtype = torch.float32,
 ) -> TouchPrediction:
     """What each candidate would do under each kept pose pair of ``result`` (one batched
-    :func:`~scope_torch.sim.touch.stroke_contact` over trials x candidates x pairs).
+    :func:`~scope_torch.stroke.stroke_contact` over trials x candidates x pairs).
 
     ``mu``: friction of the predicted push (default: the estimator's ``result.config.mu``).
     ``poker_points``, ``tool_points``: surface samples of each object tested along the strokes
@@ -173,7 +173,7 @@ def predict_touches(
     points, 4 substeps, 14 bisections) in all 240, contact points within 1.8 mm (median), 23x
     faster.
     """
-    from .sim.touch import push_direction, stroke_contact
+    from .stroke import push_direction, stroke_contact
 
     batch = _batch(result)
     event = result.events[-1]
@@ -219,7 +219,7 @@ def predict_touches(
 
 def _reverse_margin(poker: Any, tool: Any, n: int | None) -> float:
     """A forward gap (m) above which the stroke search may skip the reverse test (see
-    :func:`~scope_torch.sim.touch.stroke_contact`): the tested poker samples' coverage radius
+    :func:`~scope_torch.stroke.stroke_contact`): the tested poker samples' coverage radius
     of the poker's surface (the farthest of its dense samples from the subset, plus the dense
     samples' own largest spacing) plus both SDFs' error bounds. Cached on the poker model."""
     key = ("reverse_margin", n)
