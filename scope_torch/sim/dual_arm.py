@@ -729,9 +729,13 @@ def ati_measurement(
 # ---------------------------------------------------------------------------------------------
 # public API
 # ---------------------------------------------------------------------------------------------
-def _run(n: int, tool, poker, seed: int, noise, config, options) -> list[ContactEvent]:
+def _run(
+    n: int, tool, poker, seed: int, noise, config, options, first: int = 0
+) -> list[ContactEvent]:
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
+    if isinstance(first, bool) or not isinstance(first, int) or first < 0:
+        raise ValueError(f"first must be a non-negative integer, got {first!r}")
     if noise is None:
         noise = nz.SensorNoise()
     if not isinstance(noise, nz.SensorNoise):
@@ -739,12 +743,12 @@ def _run(n: int, tool, poker, seed: int, noise, config, options) -> list[Contact
     cfg = make_config(DualArmConfig, config, dict(options))
     event_generator(seed, 0)  # validates the seed
     with single_thread():
-        return _run_events(n, tool, poker, seed, noise, cfg)
+        return _run_events(n, tool, poker, seed, noise, cfg, first)
 
 
-def _run_events(n, tool, poker, seed, noise, cfg) -> list[ContactEvent]:
+def _run_events(n, tool, poker, seed, noise, cfg, first=0) -> list[ContactEvent]:
     ctx = _Context(tool, poker, noise, cfg)
-    plans = [_Plan(ctx, seed, i) for i in range(n)]
+    plans = [_Plan(ctx, seed, first + i) for i in range(n)]
     failed = run_plans(ctx, plans, _solve_round, cfg.max_tries)
     if failed:
         pl = failed[0]
@@ -809,17 +813,20 @@ def sample_dual_arm_events(
     poker: Any = "poker",
     noise: nz.SensorNoise | None = None,
     config: DualArmConfig | None = None,
+    first: int = 0,
     **options: Any,
 ) -> ContactEvent:
     """``n`` events as one batched ContactEvent (leading dimension n).
 
-    Event i uses the random stream of ``(seed, i)``; IK is batched over the events. The raw
+    Event i uses the random stream of ``(seed, first + i)``; IK is batched over the events
+    (``first``: the events ``first .. first + n - 1`` of the stream, e.g. one chunk of a run
+    split over machines; they equal those of ``sample_dual_arm_events(first + n, seed)``). The raw
     series are stacked as ``series[k]`` with a leading n dimension (``t``, ``steady``,
     ``contact`` are shared). ``info["events"]`` holds each event's own info and
     ``info["stats"]`` the totals (grasp acceptance, contact acceptance, IK success).
     """
     t0 = time.perf_counter()
-    events = _run(n, tool, poker, seed, noise, config, options)
+    events = _run(n, tool, poker, seed, noise, config, options, first)
     return batch_events(events, time.perf_counter() - t0)
 
 

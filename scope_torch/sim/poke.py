@@ -389,9 +389,11 @@ def _build(ctx: _PokeContext, pl: _PokePlan) -> PokeEvent:
     return PokeEvent(meas, truth, ctx.T_w_s.clone(), info)
 
 
-def _run(n, obj, seed, noise, config, options) -> list[PokeEvent]:
+def _run(n, obj, seed, noise, config, options, first=0) -> list[PokeEvent]:
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
+    if isinstance(first, bool) or not isinstance(first, int) or first < 0:
+        raise ValueError(f"first must be a non-negative integer, got {first!r}")
     noise = nz.SensorNoise() if noise is None else noise
     if not isinstance(noise, nz.SensorNoise):
         raise TypeError(f"noise must be a SensorNoise, got {type(noise).__name__}")
@@ -399,7 +401,7 @@ def _run(n, obj, seed, noise, config, options) -> list[PokeEvent]:
     event_generator(seed, 0)
     with single_thread():
         ctx = _PokeContext(obj, noise, cfg)
-        plans = [_PokePlan(ctx, seed, i) for i in range(n)]
+        plans = [_PokePlan(ctx, seed, first + i) for i in range(n)]
         failed = run_plans(ctx, plans, _solve_round, cfg.max_tries)
         if failed:
             pl = failed[0]
@@ -451,11 +453,13 @@ def sample_poke_events(
     obj: Any = "hex_key",
     noise: nz.SensorNoise | None = None,
     config: PokeConfig | None = None,
+    first: int = 0,
     **options: Any,
 ) -> PokeEvent:
-    """``n`` poke events as one batched PokeEvent (series stacked, info merged)."""
+    """``n`` poke events as one batched PokeEvent (series stacked, info merged): events
+    ``first .. first + n - 1`` of stream ``seed`` (event i uses the stream of ``(seed, i)``)."""
     t0 = time.perf_counter()
-    events = _run(n, obj, seed, noise, config, options)
+    events = _run(n, obj, seed, noise, config, options, first)
     batch = stack_poke_events(events)
     ms = [e.measurement for e in events]
     series = {}
