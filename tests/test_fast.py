@@ -877,3 +877,68 @@ def test_raw_kernels_refuse_bad_arguments():
     pts = torch.zeros(4, 3, dtype=D)
     with pytest.raises(RuntimeError, match="frames must hold 4 x 9"):
         k.cost_table(pts, torch.zeros(3, 9, dtype=D), E, nrm, R, p, w, W)
+
+
+# ---------------------------------------------------------------------------------------------
+# 6. the build cache, one directory per environment
+# ---------------------------------------------------------------------------------------------
+def test_build_key_changes_with_what_makes_a_build_incompatible(monkeypatch, tmp_path):
+    """The build directory's key: the same for the same environment (and for a change that
+    cannot matter, an unrelated variable), different when torch's version or install, the
+    Python, the compiler or the flags differ (each monkeypatched in turn)."""
+    import sys
+
+    monkeypatch.setenv("SCOPE_TORCH_CACHE", str(tmp_path))
+    base, parts = fast.build_key()
+    assert fast.build_key() == (base, parts)  # deterministic
+    monkeypatch.setenv("SCOPE_TORCH_UNRELATED", "1")
+    assert fast.build_key()[0] == base
+    assert len(base) == 64 and fast._build_dir(base).parent == tmp_path / "ext"
+    assert parts["torch"]["version"] == torch.__version__
+    assert parts["python"]["prefix"]
+
+    def changed(**undo):
+        key = fast.build_key(**undo)[0]
+        monkeypatch.undo()
+        monkeypatch.setenv("SCOPE_TORCH_CACHE", str(tmp_path))
+        return key
+
+    monkeypatch.setattr(torch, "__version__", torch.__version__ + "+other")
+    k_torch = changed()
+    monkeypatch.setattr(torch.version, "git_version", "0" * 40)
+    k_git = changed()
+    monkeypatch.setattr(torch, "__file__", str(tmp_path / "elsewhere" / "torch" / "__init__.py"))
+    k_install = changed()
+    monkeypatch.setattr(sys, "version", sys.version + " (another build)")
+    k_py = changed()
+    monkeypatch.setattr(sys, "prefix", str(tmp_path / "venv2"))
+    k_prefix = changed()
+    monkeypatch.setattr(sys, "executable", str(tmp_path / "venv2" / "bin" / "python"))
+    k_exe = changed()
+    monkeypatch.setenv("CXX", "clang++-no-such-compiler")
+    k_cxx = changed()
+    monkeypatch.setenv("CXXFLAGS", "-march=native")
+    k_env = changed()
+    k_flags = changed(cflags=("-O2",))
+    keys = [k_torch, k_git, k_install, k_py, k_prefix, k_exe, k_cxx, k_env, k_flags]
+    assert base not in keys and len(set(keys)) == len(keys)
+    assert fast.build_key() == (base, parts)  # everything restored: the same key again
+
+
+def test_a_build_says_so_on_stderr_and_a_cached_load_does_not(monkeypatch, tmp_path, capsys):
+    """_build prints one line naming the directory when it compiles, nothing when the
+    environment's build is there (torch's loader stubbed: no compiler runs here)."""
+    from torch.utils import cpp_extension
+
+    monkeypatch.setenv("SCOPE_TORCH_CACHE", str(tmp_path))
+    loads = []
+    monkeypatch.setattr(cpp_extension, "load", lambda **kw: loads.append(kw) or "module")
+    assert fast._build() == "module"
+    err = capsys.readouterr().err
+    d = fast._build_dir(fast.build_key()[0])
+    assert err.count("\n") == 1 and "building the C++ kernels" in err and str(d) in err
+    assert loads[0]["build_directory"] == str(d) and loads[0]["name"] == d.name
+    assert (d / "key.json").exists() and fast._state["cached"] is False
+    (d / f"{d.name}.so").write_bytes(b"")  # as if the build had finished
+    assert fast._build() == "module"
+    assert capsys.readouterr().err == "" and fast._state["cached"] is True

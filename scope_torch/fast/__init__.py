@@ -11,9 +11,13 @@ a friction-cone fit kernel for the many small problems of the loop (no autograd)
   every caller uses the eager path, which gives the same decisions (tested).
 * ``enabled()`` -- available and not switched off: ``SCOPE_TORCH_FAST=0`` in the environment,
   or ``use_fast(False)`` (also a context manager), selects the eager path everywhere.
-* The build goes to ``$SCOPE_TORCH_CACHE/ext/`` (keyed by the source's hash and the torch
-  version, so a change rebuilds); the first build takes ~20-60 s, a cached load ~0.1 s.
-  ``build_info()`` reports how long the load took and why it failed, if it did.
+* The build goes to ``$SCOPE_TORCH_CACHE/ext/scope_torch_fast_<key>/``, one directory per
+  environment: the key hashes everything that makes a build incompatible (the source, torch's
+  version, git version, C++ ABI and install path, Python's version, ``sys.prefix`` and
+  executable, the compiler and the flags; :func:`build_key`), so two virtual environments on
+  one machine keep their own builds instead of rebuilding each other's. The first build
+  takes ~20-60 s and says so on stderr; a cached load ~0.1 s. ``build_info()`` reports the
+  directory, how long the load took and why it failed, if it did.
 
 The kernels run on CPU tensors of float32 or float64 with a diagonal wrench weight; other
 inputs (CUDA, a full Sigma_m, gradients needed) go through the eager path. In float64 the
@@ -27,7 +31,11 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import os
+import shutil
+import sys
+import sysconfig
 import time
 import warnings
 from pathlib import Path
@@ -40,6 +48,7 @@ __all__ = [
     "enabled",
     "use_fast",
     "build_info",
+    "build_key",
     "kernels",
     "kernel_threads",
     "set_kernel_threads",
@@ -53,6 +62,7 @@ _state: dict[str, Any] = {
     "error": None,
     "load_s": None,
     "cached": None,
+    "build_dir": None,
 }
 _override: list[bool | None] = [None]
 _threads: list[int | None] = [None]
@@ -67,10 +77,70 @@ def _env_on() -> bool:
     )
 
 
-def _build() -> Any:
-    import shutil
+_CFLAGS = ("-O3", "-ffp-contract=off", "-fopenmp", "-std=c++17")
+_LDFLAGS = ("-fopenmp",)
 
+
+def _real(path: str | None) -> str:
+    return os.path.realpath(path) if path else ""
+
+
+def _compiler() -> dict[str, Any]:
+    """The C++ compiler ``torch.utils.cpp_extension`` will call (``$CXX``, else ``c++``):
+    its resolved path and that file's size and mtime (an upgrade in place changes them),
+    without running it."""
+    cxx = os.environ.get("CXX", "c++")
+    exe = shutil.which(cxx.split()[0]) if cxx.strip() else None
+    info: dict[str, Any] = {"cxx": cxx, "path": _real(exe)}
+    if exe:
+        st = os.stat(exe)
+        info["size"], info["mtime_ns"] = st.st_size, st.st_mtime_ns
+    return info
+
+
+def build_key(
+    cflags: tuple[str, ...] | list[str] = _CFLAGS, ldflags: tuple[str, ...] | list[str] = _LDFLAGS
+) -> tuple[str, dict[str, Any]]:
+    """``(key, parts)``: the hash that names the build directory, and what it hashes.
+
+    A build is reused only by a process that could have produced it: the same kernel source,
+    the same torch (version, git version, C++11 ABI, install path), the same Python (version,
+    ABI tag, ``sys.prefix``, the executable's real path) and the same compiler and flags
+    (``cflags``, ``ldflags`` and ``$CFLAGS`` / ``$CXXFLAGS`` / ``$LDFLAGS``). Cheap: nothing is
+    run."""
     import torch
+
+    parts: dict[str, Any] = {
+        "source_sha256": hashlib.sha256(_SRC.read_bytes()).hexdigest(),
+        "torch": {
+            "version": str(torch.__version__),
+            "git_version": str(getattr(torch.version, "git_version", "")),
+            "cxx11_abi": bool(getattr(torch._C, "_GLIBCXX_USE_CXX11_ABI", False)),
+            "path": _real(os.path.dirname(torch.__file__)),
+        },
+        "python": {
+            "version": sys.version,
+            "cache_tag": sys.implementation.cache_tag,
+            "soabi": sysconfig.get_config_var("SOABI"),
+            "prefix": _real(sys.prefix),
+            "executable": _real(sys.executable),
+        },
+        "compiler": _compiler(),
+        "flags": {
+            "cflags": list(cflags),
+            "ldflags": list(ldflags),
+            "env": {k: os.environ.get(k, "") for k in ("CFLAGS", "CXXFLAGS", "LDFLAGS")},
+        },
+    }
+    blob = json.dumps(parts, sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest(), parts
+
+
+def _build_dir(key: str) -> Path:
+    return cache_dir() / "ext" / f"scope_torch_fast_{key[:16]}"
+
+
+def _build() -> Any:
     from torch.utils import cpp_extension
 
     if shutil.which("ninja") is None:  # the PyPI ninja's binary, when .venv/bin is not on PATH
@@ -81,18 +151,24 @@ def _build() -> Any:
         except ImportError:
             pass
 
-    src = _SRC.read_bytes()
-    flags = ["-O3", "-ffp-contract=off", "-fopenmp", "-std=c++17"]
-    key = hashlib.sha256(src + torch.__version__.encode() + " ".join(flags).encode()).hexdigest()
-    name = f"scope_torch_fast_{key[:12]}"
-    build = cache_dir() / "ext" / name
+    key, parts = build_key()
+    build = _build_dir(key)
+    name = build.name
+    _state["build_dir"] = str(build)
     build.mkdir(parents=True, exist_ok=True)
     _state["cached"] = (build / f"{name}.so").exists()
+    if not _state["cached"]:
+        print(
+            f"scope_torch.fast: building the C++ kernels (once per environment, ~30 s) in {build}",
+            file=sys.stderr,
+            flush=True,
+        )
+        (build / "key.json").write_text(json.dumps(parts, indent=1, sort_keys=True) + "\n")
     return cpp_extension.load(
         name=name,
         sources=[str(_SRC)],
-        extra_cflags=flags,
-        extra_ldflags=["-fopenmp"],
+        extra_cflags=list(_CFLAGS),
+        extra_ldflags=list(_LDFLAGS),
         build_directory=str(build),
         verbose=False,
     )
@@ -205,14 +281,15 @@ def call(name: str, *args: Any) -> Any:
 def build_info() -> dict[str, Any]:
     """``{"available", "enabled", "load_s", "cached", "error", "source", "build_dir"}``
     (builds on first call): ``load_s`` is the first call's cost, a compile when ``cached`` is
-    False, a load of the cached build when True."""
+    False, a load of the cached build when True; ``build_dir`` this environment's build
+    directory (see :func:`build_key`)."""
     ok = available()
     return {
         "available": ok,
         "enabled": enabled(),
         "load_s": _state["load_s"],
         "cached": _state.get("cached"),
-        "build_dir": str(cache_dir() / "ext"),
+        "build_dir": _state.get("build_dir"),
         "error": _state["error"],
         "source": str(_SRC),
     }
