@@ -67,13 +67,7 @@ import torch
 from .cpf import NoContactError
 from .nnls import cone_nnls, friction_cone_edges
 from .particle_filter import ContactParticleFilter
-from .robot.surfaces import (
-    RobotSurface,
-    contact_jacobians,
-    primitive_sdf,
-    robot_surface,
-    sample_primitive_surface,
-)
+from .robot.surfaces import contact_jacobians
 
 __all__ = [
     "RobotCPF",
@@ -81,33 +75,7 @@ __all__ = [
     "RobotCPFDraws",
     "RobotContactBelief",
     "TrialGrid",
-    # the link surfaces, now in scope_torch.robot.surfaces (old import path kept)
-    "RobotSurface",
-    "contact_jacobians",
-    "primitive_sdf",
-    "robot_surface",
-    "sample_primitive_surface",
 ]
-
-#: moved to scope_torch.experiments.robot_cpf (which imports this module, so they cannot be
-#: re-exported here without an import cycle)
-_MOVED = {
-    "eval_robot_cpf": "run",
-    "format_robot_cpf": "format",
-    "default_eval_config": "default_eval_config",
-    "MEASUREMENTS": "MEASUREMENTS",
-    "EVAL_LINKS": "EVAL_LINKS",
-}
-
-
-def __getattr__(name: str) -> Any:
-    if name in _MOVED:
-        raise AttributeError(
-            f"scope_torch.cpf_robot.{name} moved: use scope_torch.experiments.robot_cpf."
-            f"{_MOVED[name]}"
-        )
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
 
 # --------------------------------------------------------------------------------------------
 # nearest-sample lookup: a hash grid per trial
@@ -281,7 +249,7 @@ class RobotContactBelief:
 
     ``forces`` is the force that the environment applies to the robot at each particle (the
     NNLS optimum), ``forces_contact`` the same in the contact frame; ``link`` indexes
-    ``link_names``; ``indices`` index the :class:`RobotSurface` samples.
+    ``link_names``; ``indices`` index the :class:`~scope_torch.robot.surfaces.RobotSurface` samples.
     """
 
     indices: torch.Tensor  # (..., N)

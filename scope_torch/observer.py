@@ -2,7 +2,7 @@
 recorded joint data to an :class:`~scope_torch.events.ArmMeasurement`.
 
 The contact simulator that feeds it (a PD-controlled arm pushed at a link) is
-:mod:`scope_torch.sim.proprioception`; its names stay importable from here.
+:mod:`scope_torch.sim.proprioception`.
 
 The observer (the paper's Eq. 2, with the gravity term written out): with
 ``H qdd + C qd + g = tau + tau_ext`` the momentum ``p = H qd`` obeys
@@ -48,18 +48,6 @@ __all__ = [
     "measurement_from_joint_data",
     "window_residual",
 ]
-
-#: moved to :mod:`scope_torch.sim.proprioception`, still importable from here
-_MOVED = ("ContactTrajectory", "JointPDController", "simulate_contact_trajectory")
-
-
-def __getattr__(name: str) -> Any:
-    # lazy: sim.proprioception sits above this module (it does not import it: no cycle)
-    if name in _MOVED:
-        from .sim import proprioception
-
-        return getattr(proprioception, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _tensor(x: Any, name: str, dtype: torch.dtype | None = None, device: Any = None):

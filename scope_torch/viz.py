@@ -638,8 +638,9 @@ def plot_saturation(rows: list[dict[str, Any]], path: str | Path, title: str = "
 
 
 def plot_scaling(scaling: dict[str, Any], path: str | Path) -> Path:
-    """Benchmark scaling (``scope_torch.bench``): trial time against N_opp and N_clp on log-log
-    axes, total and split into CPFGrasp and pair-loss time, with the fitted exponents."""
+    """Benchmark scaling (``scope_torch.experiments.bench``): trial time against N_opp and
+    N_clp on log-log axes, total and split into CPFGrasp and pair-loss time, with the fitted
+    exponents."""
     plt = _plt()
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.6))

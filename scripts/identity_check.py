@@ -10,7 +10,7 @@ simulated contact trajectory), cpf_robot (the robot-link CPF), cpfgrasp (CPFGras
 scope (SCOPE poses, particles, history), refine (SCOPE with the default refinement), prior
 (a tiny trained MDN prior: samples, log-probabilities, SCOPE with it). Integer tensors
 (indices, the decisions) must be equal; floats within ``--atol`` (default 1e-9), relative to
-max(1, |value|). Only public API calls: the same script runs on the old and the new layout.
+max(1, |value|). Only public API calls, at their one import path each.
 """
 
 from __future__ import annotations
@@ -69,25 +69,20 @@ def _robot() -> dict[str, Any]:
 def _observer() -> dict[str, Any]:
     import scope_torch.observer as ob
     from scope_torch import load_robot
+    from scope_torch.sim.proprioception import simulate_contact_trajectory
 
     r = load_robot("panda")
-    fn = getattr(ob, "simulate_contact_trajectory", None)
-    if fn is None:  # moved to sim/ by the refactor
-        from scope_torch.sim import proprioception as sp
-
-        fn = sp.simulate_contact_trajectory
     q0 = torch.tensor([0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8], dtype=torch.float64)
-    tr = fn(r, q0, 0.4, tau_noise_std=0.05, generator=torch.Generator().manual_seed(0))
+    gen = torch.Generator().manual_seed(0)
+    tr = simulate_contact_trajectory(r, q0, 0.4, tau_noise_std=0.05, generator=gen)
     gamma, wrench = ob.measurement_from_joint_data(r, tr.t, tr.q, tr.qd, tr.tau_motor)
     return {"gamma": gamma, "wrench": wrench, "q": tr.q}
 
 
 def _cpf_robot() -> dict[str, Any]:
-    try:
-        from scope_torch.experiments.robot_cpf import run as eval_robot_cpf
-    except ImportError:
-        from scope_torch.cpf_robot import eval_robot_cpf
-    res = eval_robot_cpf(trials=4, seed=0)
+    from scope_torch.experiments.robot_cpf import run
+
+    res = run(trials=4, seed=0)
     return {k: v for k, v in res.items() if "elapsed" not in k and "time" not in k}
 
 

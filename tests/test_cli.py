@@ -1,5 +1,5 @@
 """Smoke tests of the ``scope-torch`` command: info, eval, bench (tiny configs, JSON schemas),
-the registry, each experiment's own options, the old import paths."""
+the registry, each experiment's own options."""
 
 import importlib.util
 import json
@@ -267,19 +267,6 @@ def test_building_the_parser_imports_no_plotting_or_solver():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
-
-
-def test_old_import_paths():
-    from scope_torch import bench, evaluate
-    from scope_torch.experiments import ablation, cpfgrasp, sweep
-    from scope_torch.experiments import bench as xbench
-
-    assert evaluate.eval_ablation is ablation.eval_ablation
-    assert evaluate.eval_sweep is sweep.eval_sweep
-    assert evaluate.eval_cpfgrasp is cpfgrasp.run
-    assert evaluate.summary_row is scope_rows.summary_row
-    assert evaluate.CLIError is common.CLIError
-    assert bench.run_bench is xbench.run is xbench.run_bench
 
 
 def test_demo_runs_touches_and_writes_figures(tmp_path, capsys):

@@ -1,5 +1,5 @@
 """scope_torch.experiments.bench: a tiny run gives the keys users read, with its seed and
-options; the old path scope_torch.bench is the same functions."""
+options."""
 
 from __future__ import annotations
 

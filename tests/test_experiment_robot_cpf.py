@@ -56,12 +56,3 @@ def test_add_parser_runs_the_experiment(tmp_path, capsys):
     # one code path, the same seed: the same errors (floats through JSON round-trip exactly)
     assert got["mean_error_cm"] == want["mean_error_cm"]
     assert [t["link"] for t in got["per_trial"]] == [t["link"] for t in want["per_trial"]]
-
-
-def test_old_names_point_to_the_new_module():
-    import scope_torch.cpf_robot as cr
-
-    with pytest.raises(AttributeError, match=r"experiments\.robot_cpf\.run"):
-        cr.eval_robot_cpf  # noqa: B018
-    with pytest.raises(AttributeError, match="no attribute"):
-        cr.no_such_name  # noqa: B018

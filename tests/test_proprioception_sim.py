@@ -83,15 +83,6 @@ def test_semi_implicit_and_wrench_moment(panda):
     assert float((still.q - Q0[0]).abs().max()) < 1e-9
 
 
-def test_old_import_path():
-    from scope_torch import observer
-
-    assert observer.simulate_contact_trajectory is simulate_contact_trajectory
-    assert observer.JointPDController is JointPDController
-    with pytest.raises(AttributeError):
-        observer.no_such_name  # noqa: B018
-
-
 def test_bad_inputs(panda):
     with pytest.raises(ValueError, match="unknown link"):
         simulate_contact_trajectory(panda, Q0[0], 0.01, contact_point_link=("nope", (0, 0, 0)))

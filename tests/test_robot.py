@@ -667,12 +667,10 @@ def test_point_jacobian_matches_finite_differences(panda: Robot, link: str) -> N
 def test_robot_owns_its_dynamics_and_surfaces(panda: Robot) -> None:
     """One dynamics model per (gripper width, gravity) and one surface per (spacing, width),
     kept on the robot and shared by its .to() copies; both read the robot's one URDF parse."""
-    from scope_torch.dynamics import dynamics_model as old_path
     from scope_torch.robot import RigidBodyDynamics, dynamics_model
 
     d = panda.dynamics()
     assert isinstance(d, RigidBodyDynamics) and d is panda.dynamics(None) is dynamics_model(panda)
-    assert old_path is dynamics_model
     assert panda.dynamics(0.02) is not d and panda.dynamics(0.02) is panda.dynamics(0.02)
     r32 = panda.to(torch.float32)
     assert r32.dynamics() is d and r32.surface() is panda.surface()
@@ -697,23 +695,22 @@ def test_joint_tensor(panda: Robot) -> None:
         panda.joint_tensor(torch.zeros(7, dtype=DT), check_limits=False)
 
 
-def test_import_is_light_and_paths_are_kept() -> None:
+def test_import_is_light() -> None:
     """``import scope_torch`` loads neither pytorch-kinematics nor yourdfpy (each is imported
-    on the first robot); the old import paths of the moved public names still work."""
+    on the first robot); the robot package exports its public names."""
     import subprocess
     import sys
 
     code = (
-        "import sys, scope_torch, scope_torch.robot, scope_torch.dynamics, scope_torch.observer;"
+        "import sys, scope_torch, scope_torch.robot, scope_torch.observer;"
         "print('pytorch_kinematics' in sys.modules, 'yourdfpy' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
     import scope_torch.robot as R
-    from scope_torch.cpf_robot import RobotSurface, robot_surface
-    from scope_torch.robot.surfaces import RobotSurface as RS
+    from scope_torch.robot import surfaces
 
-    assert RobotSurface is RS and robot_surface is R.robot_surface
+    assert R.RobotSurface is surfaces.RobotSurface and R.robot_surface is surfaces.robot_surface
     for name in ("Robot", "load_robot", "Rig", "RigArm", "Table", "load_rig", "GripperSpec"):
         assert hasattr(R, name)
     assert not hasattr(R.kinematics, "_blockdiag_rot") and not hasattr(R.kinematics, "_skew")

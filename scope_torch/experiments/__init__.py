@@ -19,8 +19,7 @@ and add one line to ``EVAL``::
     "touches": "touches",
 
 Layering: the experiments may import anything in scope_torch; nothing in scope_torch imports
-them except :mod:`scope_torch.cli` and the old-path modules ``scope_torch.evaluate`` and
-``scope_torch.bench``.
+them except :mod:`scope_torch.cli`.
 """
 
 from __future__ import annotations
