@@ -961,6 +961,13 @@ class CPFGrasp:
             )
         return out
 
+    def detected(self, m: ArmMeasurement) -> torch.Tensor:
+        """Whether the arm's measured force stands out of its noise, ``(*B,)`` bool: the
+        force's whitened norm (by the diagonal of ``wrench_cov``) is at least
+        ``CPFConfig.min_force_sigma``."""
+        var = torch.diagonal(m.wrench_cov, dim1=-2, dim2=-1)[..., :3]
+        return (m.wrench[..., :3].square() / var).sum(-1).sqrt() >= self.config.min_force_sigma
+
     def _check_contact(self, m: ArmMeasurement, name: str = "measurement") -> None:
         """Raise :class:`NoContactError` naming ``name`` (the arm) if its force is in noise."""
         var = torch.diagonal(m.wrench_cov, dim1=-2, dim2=-1)[..., :3]

@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import torch
 
 from . import geometry as geo
-from .cpf import ContactBelief, CPFConfig, CPFGrasp
+from .cpf import ContactBelief, CPFConfig, CPFGrasp, NoContactError
 from .events import ContactEvent, check_covariance, stack_events
 from .geometry import se2_weighted_mean
 from .grasp import grasp_valid
@@ -48,6 +49,8 @@ from .resample import low_variance_resample, normalize_log_weights
 __all__ = ["ScopeConfig", "Scope", "ScopeResult", "PoseBelief", "se2_weighted_mean", "best_pairs"]
 
 OBJECTS = ("poker", "tool")
+#: what a touch that one arm's noise hides does (:attr:`ScopeConfig.soft_touch`)
+SOFT_TOUCH = ("use", "skip", "refuse")
 
 
 @dataclass
@@ -150,6 +153,21 @@ class ScopeConfig:
             one; the touches so far may tell. 0: continue from the previous particles only. On
             24 tuning rigs the effect on E_agg after three touches was a trend within the noise
             (docs/multitouch.md); it costs about one trial's cost-table work per touch so far.
+        soft_touch: several touches: what a touch that only one arm detects does (a hit whose
+            force on the other arm is within ``CPFConfig.min_force_sigma`` of that arm's noise:
+            at a Franka's joint-torque noise a push of a few newtons often is, while the
+            poking arm's F/T sensor sees it clearly). "use" (default): it is scored on what it
+            holds: in the filter by its geometry only (the penetration term; the quiet arm's
+            contact fit is noise, so the contact and force terms and the evidence term skip
+            it), in the pose search by the joint contact model, which whitens each arm's
+            wrench by its own noise, so the quiet arm just weighs little; rejuvenation reads
+            only the detecting arm's evidence; refinement needs the latest touch detected by
+            both. "skip": it is left out, with a warning naming it (a sequence of one grasp
+            runs as if it had not been recorded). "refuse": :class:`NoContactError` naming
+            the event, as the paper's single-touch SCOPE does. A touch neither arm detects
+            (and not marked a miss) is skipped with a warning under "use" and "skip". A
+            single touch without memory is always refused (the paper's SCOPE needs both
+            arms' contact wrenches), and so is a sequence none of whose touches is usable.
         search: several touches (not in the paper; on by default, None returns the filter's
             kept pairs as before): after the pose iterations of a run with several touches,
             for the trials with at least ``search.min_hits`` (1) touches that hit, a
@@ -213,12 +231,14 @@ class ScopeConfig:
     touch_tol: float = 0.001
     rejuvenate: int = 100
     search: PoseSearchConfig | None = field(default_factory=PoseSearchConfig)
+    soft_touch: str = "use"
 
     def __post_init__(self) -> None:
         for name, allowed in (
             ("cpf_init", ("uniform", "scored")),
             ("cpf_evaluate", ("auto", "table", "particles")),
             ("penetration_set", ("area", "voxel_band")),
+            ("soft_touch", SOFT_TOUCH),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(
@@ -523,7 +543,15 @@ class Scope:
         touches, particles = [event], init
         if isinstance(init, ScopeResult):
             touches, particles = [*(init.events or []), event], init.particles
-        return self._run_touches(touches, seed, generator, particles)
+            memory = bool(init.events) and self.config.soft_touch != "refuse"
+            if memory:
+                self._check_touches(touches, soft_ok=True)
+                if self._drop(touches[-1:], len(touches) - 1)[0]:
+                    return init  # skipped: the belief is the previous one
+                self._check_usable(touches)
+        else:
+            memory = False
+        return self._run_touches(touches, seed, generator, particles, soft_ok=memory)
 
     def run_sequence(
         self,
@@ -539,17 +567,103 @@ class Scope:
             events = [events]
         if not isinstance(events, (list, tuple)) or len(events) < 1:
             raise ValueError("run_sequence needs a non-empty list of ContactEvents")
-        self._check_touches(list(events))  # every touch checked before any work
+        events = list(events)
+        soft_ok = self.config.soft_touch != "refuse"
+        self._check_touches(events, soft_ok=soft_ok)  # every touch checked before any work
+        if soft_ok:
+            drop = self._drop(events)
+            events = [e for e, d in zip(events, drop, strict=True) if not d]
+            if not events:
+                raise NoContactError(
+                    "run_sequence: no touch of the sequence is usable (every one is a hit that "
+                    f"ScopeConfig.soft_touch={self.config.soft_touch!r} leaves out)"
+                )
+            self._check_usable(events)
+            if len(events) == 1:  # a single touch: the paper's SCOPE, both arms' wrenches
+                soft_ok = False
+                self._check_touches(events)
         if generator is None:
             device = events[0].poker.wrench.device
             generator = torch.Generator(device=device).manual_seed(0 if seed is None else int(seed))
         result = None
-        for e in events:  # one filter update per touch: the online order, each one batched
-            result = self.run(e, generator=generator, init=result)
+        for k in range(len(events)):  # one update per touch: the online order, each one batched
+            particles = None if result is None else result.particles
+            result = self._run_touches(events[: k + 1], None, generator, particles, soft_ok)
         return result
 
+    def _detection(self, touches: list[ContactEvent]) -> dict[str, torch.Tensor]:
+        """Per touch, stacked ``(*B, K)``: ``miss``, and whether each arm detects the contact
+        (its force out of its noise, :meth:`~scope_torch.cpf.CPFGrasp.detected`)."""
+        nb = len(touches[0].batch_shape)
+        out = {
+            "miss": torch.stack(
+                [
+                    torch.as_tensor(e.miss, device=e.poker.wrench.device).expand(e.batch_shape)
+                    for e in touches
+                ],
+                nb,
+            )
+        }
+        for k in OBJECTS:
+            out[k] = torch.stack([self.cpf.detected(getattr(e, k)) for e in touches], nb)
+        return out
+
+    def _touch_roles(self, touches: list[ContactEvent]) -> dict[str, torch.Tensor]:
+        """``(*B, K)`` masks: ``full`` (a hit both arms detect: every term), ``geo`` (a hit
+        scored by its geometry in the filter and by the joint contact model in the search:
+        one arm detects it, ``soft_touch="use"``), ``search`` (the touches the pose search
+        scores as hits), ``miss``; a hit in none of them is left out."""
+        d = self._detection(touches)
+        hit = ~d["miss"]
+        both = hit & d["poker"] & d["tool"]
+        if self.config.soft_touch != "use":  # "refuse" was checked; "skip" leaves them out
+            return {"full": both, "geo": torch.zeros_like(both), "search": both, "miss": d["miss"]}
+        one = hit & (d["poker"] ^ d["tool"])
+        return {"full": both, "geo": one, "search": both | one, "miss": d["miss"]}
+
+    def _drop(self, touches: list[ContactEvent], offset: int = 0) -> list[bool]:
+        """Which touches are left out in every trial (warned, naming them); in a batch whose
+        trials differ, a left-out touch weighs nothing in its trials (warned too)."""
+        r = self._touch_roles(touches)
+        out = []
+        nb = r["full"].dim() - 1
+        for i in range(len(touches)):
+            sel = (slice(None),) * nb + (i,)
+            left = ~(r["full"][sel] | r["geo"][sel] | r["miss"][sel])
+            if not bool(left.any()):
+                out.append(False)
+                continue
+            where = f" in trials {torch.nonzero(left).tolist()}" if left.dim() else ""
+            whole = bool(left.all())
+            warnings.warn(
+                f"events[{i + offset}]{where}: a hit whose force "
+                f"{'only one arm' if self.config.soft_touch == 'skip' else 'neither arm'} "
+                f"detects (within CPFConfig.min_force_sigma {self.cpf.config.min_force_sigma} "
+                "sigma of the noise) is left out (ScopeConfig.soft_touch="
+                f"{self.config.soft_touch!r})",
+                stacklevel=3,
+            )
+            out.append(whole)
+        return out
+
+    def _check_usable(self, touches: list[ContactEvent]) -> None:
+        """Refuse a sequence that, in some trial, has no usable touch."""
+        r = self._touch_roles(touches)
+        ok = (r["full"] | r["geo"] | r["miss"]).any(-1)
+        if not bool(ok.all()):
+            where = f" in trials {torch.nonzero(~ok).tolist()}" if ok.dim() else ""
+            raise NoContactError(
+                f"no touch of the sequence is usable{where}: each is a hit whose force "
+                "neither arm (or, with ScopeConfig.soft_touch='skip', only one arm) detects"
+            )
+
     def _run_touches(
-        self, touches: list[ContactEvent], seed: Any, generator: Any, init: Any
+        self,
+        touches: list[ContactEvent],
+        seed: Any,
+        generator: Any,
+        init: Any,
+        soft_ok: bool = False,
     ) -> ScopeResult:
         event = touches[-1]
         if generator is None:
@@ -557,11 +671,11 @@ class Scope:
             generator = torch.Generator(device=device).manual_seed(0 if seed is None else int(seed))
         n_threads = self.config.num_threads
         if n_threads is None or event.poker.wrench.device.type != "cpu":
-            return self._run(touches, generator, init)
+            return self._run(touches, generator, init, soft_ok)
         before = torch.get_num_threads()
         torch.set_num_threads(n_threads)
         try:
-            return self._run(touches, generator, init)
+            return self._run(touches, generator, init, soft_ok)
         finally:
             torch.set_num_threads(before)
 
@@ -586,7 +700,7 @@ class Scope:
         return self.run(events, seed=seed, generator=generator, init=init)
 
     # ------------------------------------------------------------------ internals
-    def _check_event(self, event: ContactEvent, name: str = "event") -> None:
+    def _check_event(self, event: ContactEvent, name: str = "event", soft_ok: bool = False) -> None:
         for k in OBJECTS:
             m = getattr(event, k)
             obj = m.object
@@ -598,12 +712,12 @@ class Scope:
                     )
             check_covariance(m.wrench_cov, f"{name}.{k}.wrench_cov")
             miss = torch.as_tensor(event.miss)
-            if bool(miss.all()):
+            if bool(miss.all()) or soft_ok:
                 continue  # a miss has no contact force; its stroke is what it tells
             hit = ~miss
             self.cpf._check_contact(m if not miss.any() else m[hit], f"{name}.{k} (the {k} arm)")
 
-    def _check_touches(self, touches: list[ContactEvent]) -> None:
+    def _check_touches(self, touches: list[ContactEvent], soft_ok: bool = False) -> None:
         """Every touch valid on its own, and all of one grasp: the same batch shape, objects,
         dtype, device and (within ``touch_tol``) gripper widths; a miss carries its stroke."""
         c = self.config
@@ -613,7 +727,7 @@ class Scope:
             name = f"events[{i}]" if many else "event"
             if not isinstance(e, ContactEvent):
                 raise TypeError(f"{name} must be a ContactEvent, got {type(e).__name__}")
-            self._check_event(e, name)
+            self._check_event(e, name, soft_ok)
             if bool(torch.as_tensor(e.miss).any()) and e.poker.path is None:
                 raise ValueError(
                     f"{name} is a miss but has no poker.path: a missed poke tells the estimator "
@@ -685,12 +799,13 @@ class Scope:
         ev: ContactEvent,
         event0: ContactEvent,
         xzt: dict[str, torch.Tensor],
-        hit_w: torch.Tensor,
+        hit_w: dict[str, torch.Tensor],
         nominal: dict[str, torch.Tensor],
         gen: torch.Generator,
     ) -> dict[str, torch.Tensor]:
         """The ``N_opp`` best of the previous particles and ``rejuvenate`` fresh prior draws per
-        object, by the summed best single-contact cost over the touches that hit."""
+        object, by the summed best single-contact cost over the touches that hit (``hit_w[k]``,
+        ``(*B, K)``: the touches whose arm ``k`` detected the contact)."""
         c = self.config
         B = tuple(event0.batch_shape)
         nb, K = len(B), ev.batch_shape[-1]
@@ -701,7 +816,7 @@ class Scope:
             T = geo.se2_to_matrix(cand) @ nominal[k]
             Tk = T.unsqueeze(nb).expand(*B, K, *T.shape[nb:])
             cost = self.cpf.best_costs(getattr(ev, k), Tk)  # (*B, K, n + R)
-            total = (cost * hit_w[..., None]).sum(nb)
+            total = (cost * hit_w[k][..., None]).sum(nb)
             best = total.topk(c.n_opp, dim=-1, largest=False, sorted=True).indices
             out[k] = torch.gather(cand, -2, best[..., None].expand(*B, c.n_opp, 3))
         return out
@@ -773,21 +888,36 @@ class Scope:
         out.update(ctx.extras)
         return out
 
-    def _run(self, touches: list[ContactEvent], gen: torch.Generator, init: Any) -> ScopeResult:
+    def _run(
+        self, touches: list[ContactEvent], gen: torch.Generator, init: Any, soft_ok: bool = False
+    ) -> ScopeResult:
         t0 = time.perf_counter()
         c = self.config
-        self._check_touches(touches)
+        self._check_touches(touches, soft_ok)
         event = touches[0]  # the grasp (validity, prior context) is that of every touch
         dtype = event.poker.wrench.dtype
         B = tuple(event.batch_shape)
         nb, K = len(B), len(touches)
-        # one touch that hit: the paper's SCOPE, unchanged. Otherwise every per-touch tensor has
-        # batch (*B, K): all touches of all pose pairs in one pass, summed over touches.
-        multi = K > 1 or bool(torch.as_tensor(event.miss).any())
+        roles = self._touch_roles(touches) if soft_ok else None
+        # one touch that both arms detect: the paper's SCOPE, unchanged. Otherwise every
+        # per-touch tensor has batch (*B, K): all touches of all pose pairs in one pass, summed
+        # over touches.
+        multi = (
+            K > 1
+            or bool(torch.as_tensor(event.miss).any())
+            or (roles is not None and not bool(roles["full"].all()))
+        )
         ev = self._stack_touches(touches) if multi else event
         if multi:
-            miss = torch.as_tensor(ev.miss, device=ev.poker.device)  # (*B, K)
-            hit_w = (~miss).to(dtype)
+            miss = torch.as_tensor(ev.miss, device=ev.poker.device).expand(ev.batch_shape)
+            if roles is None:  # every hit detected by both arms (checked)
+                full = ~miss
+                roles = {"full": full, "geo": torch.zeros_like(full), "search": full}
+            full_w = roles["full"].to(dtype)
+            hit_w = (roles["full"] | roles["geo"]).to(dtype)  # the filter's touches
+            search_w = roles["search"].to(dtype)
+            geo_only = roles["geo"]
+            any_geo = bool(geo_only.any())
             any_miss = bool(miss.any()) and c.eta_miss > 0
         nominal = {
             k: torch.as_tensor(getattr(event, k).object.T_ee_obj_nominal).to(dtype) for k in OBJECTS
@@ -811,7 +941,14 @@ class Scope:
         ):
             pen_set = self._penetration_clusters(event.poker.object, dtype)
         if multi and init is not None and c.rejuvenate > 0 and bool((hit_w > 0).any()):
-            xzt = self._rejuvenate(ev, event, xzt, hit_w, nominal, gen)
+            # each object's single-contact evidence from the touches its own arm detected
+            if any_geo:
+                det = self._detection(touches)
+                rj_w = {k: (hit_w > 0) & det[k] for k in OBJECTS}
+                rj_w = {k: v.to(dtype) for k, v in rj_w.items()}
+            else:
+                rj_w = {k: hit_w for k in OBJECTS}
+            xzt = self._rejuvenate(ev, event, xzt, rj_w, nominal, gen)
         history: list[dict[str, torch.Tensor]] = []
         n = c.n_opp
         for _it in range(c.n_os):
@@ -834,9 +971,21 @@ class Scope:
                 ev_t = _log_evidence(bel["tool"], c)
                 S = S - c.eta_q * (ev_p[..., :, None] + ev_t[..., None, :])
             if multi:  # misses have no contact to score: only their free space counts
+                if any_geo:  # a touch one arm detects: its geometry only (soft_touch "use")
+                    pen = PAIR_LOSSES["penetration"]
+                    S_geo = (
+                        getattr(c, pen.weight) * L["penetration"]
+                        if "penetration" in c.losses
+                        else torch.zeros_like(S)
+                    )
+                    S = torch.where(geo_only[..., None, None], S_geo, S)
                 S = (S * hit_w[..., None, None]).sum(nb)
                 L = {
-                    name: None if v is None else (v * hit_w[..., None, None]).sum(nb)
+                    name: None
+                    if v is None
+                    else (
+                        v * (hit_w if name in ("penetration", "n_pp") else full_w)[..., None, None]
+                    ).sum(nb)
                     for name, v in L.items()
                 }
                 if any_miss:
@@ -867,7 +1016,9 @@ class Scope:
             # with several touches refinement works on the latest touch (when it hit): its
             # contact, with the pose pairs that all touches chose
             last_bel = {k: _touch_belief(bel[k], K - 1, nb) for k in OBJECTS} if multi else bel
-            can_refine = not bool(torch.as_tensor(touches[-1].miss).any())
+            can_refine = not bool(torch.as_tensor(touches[-1].miss).any()) and (
+                not multi or bool(roles["full"][..., -1].all())
+            )
             if (
                 c.refine is not None
                 and can_refine
@@ -905,10 +1056,12 @@ class Scope:
         use = None
         if K > 1 and c.search is not None:
             # the trials with enough touches that hit (one hit leaves the poses open)
-            use = (hit_w > 0).sum(nb) >= c.search.min_hits  # (*B,)
+            use = (search_w > 0).sum(nb) >= c.search.min_hits  # (*B,)
         if use is not None and bool(use.any()):
             t_s = time.perf_counter()
-            found, chains = self._search(ev, event, miss, hit_w, nominal, pen_set, final_xzt, gen)
+            found, chains = self._search(
+                ev, event, miss, search_w, nominal, pen_set, final_xzt, gen
+            )
             search_info = {
                 "start_score": found.start_score,
                 "score": found.score,

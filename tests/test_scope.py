@@ -500,8 +500,11 @@ def test_sequence_bad_inputs(touches):
     with pytest.raises(TypeError, match=r"events\[1\] must be a ContactEvent"):
         sc.run_sequence([touches[0], "touch"])
     quiet = dataclasses.replace(touches[2].tool, wrench=torch.zeros(6, dtype=D))
+    refuse = Scope(ScopeConfig(**FAST, soft_touch="refuse"))
     with pytest.raises(NoContactError, match=r"no contact on events\[1\]\.tool"):
-        sc.run_sequence([touches[0], ContactEvent(touches[2].poker, quiet)])
+        refuse.run_sequence([touches[0], ContactEvent(touches[2].poker, quiet)])
+    with pytest.raises(ValueError, match=r"ScopeConfig\.soft_touch must be one of"):
+        ScopeConfig(soft_touch="ignore")
 
 
 def test_refinement_and_priors_keep_working_with_memory(touches):
@@ -585,3 +588,98 @@ def test_no_contact_error_names_the_arm(event, arm):
     arms = {"poker": event.poker, "tool": event.tool, arm: quiet}
     with pytest.raises(NoContactError, match=rf"no contact on event\.{arm} \(the {arm} arm\)"):
         Scope().run(ContactEvent(arms["poker"], arms["tool"]), seed=0)
+
+
+# ------------------------------------------------------------------------------ soft touches
+def _soft(e, arm="tool"):
+    """``e`` with ``arm``'s wrench replaced by noise-level values: a whitened force norm of
+    0.5 * sqrt(3) < min_force_sigma (3), as when a light push hides in that arm's noise."""
+    m = getattr(e, arm)
+    sd = torch.diagonal(m.wrench_cov, dim1=-2, dim2=-1).sqrt()
+    quiet = dataclasses.replace(m, wrench=0.5 * sd)
+    arms = {"poker": e.poker, "tool": e.tool, arm: quiet}
+    return ContactEvent(arms["poker"], arms["tool"], e.truth, e.info, e.miss)
+
+
+def _summed_joint_contact(cfg, result, events):
+    """``sum_k L_J^(k)`` of the pairs (poker i, tool i) of ``result.poses`` over ``events``,
+    from losses.joint_contact on each touch alone (no stacking)."""
+    s = cfg.search
+    T = {k: result.poses[k].T_ee_obj for k in ("poker", "tool")}
+    return sum(
+        losses.joint_contact(
+            e,
+            T["poker"],
+            T["tool"],
+            cfg.mu,
+            cfg.n_f,
+            s.gap_sigma,
+            s.tangency_sigma,
+            (s.force_sigma, s.lever_sigma),
+            pairwise=True,
+        )["L_J"]
+        for e in events
+    )
+
+
+def test_a_soft_touch_is_used_by_the_search_and_skipped_on_request(touches):
+    """A touch whose holding-arm force is within noise: "use" (default) keeps the sequence and
+    the pose search scores it (the posterior samples' scores are the summed joint contact
+    loss of both touches, recomputed touch by touch); "skip" warns naming it and gives the
+    result of the sequence without it; "refuse" raises; alone it is refused."""
+    t0, soft = touches[0], _soft(touches[1])
+    cfg = ScopeConfig(**FAST)
+    assert not bool(Scope(cfg).cpf.detected(soft.tool)) and bool(
+        Scope(cfg).cpf.detected(soft.poker)
+    )
+    used = Scope(cfg).run_sequence([t0, soft], seed=2)
+    assert len(used.events) == 2 and bool(used.posterior["used"])
+    both = _summed_joint_contact(cfg, used, [t0, soft])
+    first = _summed_joint_contact(cfg, used, [t0])
+    torch.testing.assert_close(used.posterior["score"], both, rtol=1e-6, atol=1e-6)
+    assert bool((both > first).all())  # the soft touch's own L_J is in the score (and > 0)
+
+    skip = ScopeConfig(**FAST, soft_touch="skip")
+    with pytest.warns(UserWarning, match=r"events\[1\].*left out.*soft_touch='skip'"):
+        skipped = Scope(skip).run_sequence([t0, soft, touches[2]], seed=2)
+    _same_result(skipped, Scope(skip).run_sequence([t0, touches[2]], seed=2))
+    with pytest.warns(UserWarning, match=r"events\[1\].*left out"):
+        online = Scope(skip).run(soft, init=Scope(skip).run(t0, seed=2), seed=2)
+    assert len(online.events) == 1  # the previous belief, unchanged
+
+    with pytest.raises(NoContactError, match=r"no contact on events\[1\]\.tool"):
+        Scope(ScopeConfig(**FAST, soft_touch="refuse")).run_sequence([t0, soft], seed=2)
+    for policy in ("use", "skip"):  # the paper's SCOPE needs both arms' wrenches
+        with pytest.raises(NoContactError, match=r"no contact on event\.tool"):
+            Scope(ScopeConfig(**FAST, soft_touch=policy)).run(soft, seed=2)
+        with pytest.raises(NoContactError):
+            Scope(ScopeConfig(**FAST, soft_touch=policy)).run_sequence([soft], seed=2)
+
+
+def test_a_soft_first_touch_and_a_touch_neither_arm_detects(touches):
+    """The soft touch may come first (the filter scores it by its geometry, the next touch
+    completes it); a hit neither arm detects is left out with a warning."""
+    cfg = ScopeConfig(**FAST)
+    soft = _soft(touches[0], "poker")
+    r = Scope(cfg).run_sequence([soft, touches[1]], seed=5)
+    assert len(r.events) == 2 and bool(r.posterior["used"])
+    assert all(bool(torch.isfinite(r.estimate()[k]).all()) for k in ("poker", "tool"))
+    dead = _soft(_soft(touches[2], "poker"), "tool")
+    with pytest.warns(UserWarning, match=r"events\[1\].*neither arm.*left out"):
+        r2 = Scope(cfg).run_sequence([touches[0], dead, touches[1]], seed=5)
+    _same_result(r2, Scope(cfg).run_sequence([touches[0], touches[1]], seed=5))
+    with pytest.raises(NoContactError, match="no touch of the sequence is usable"):
+        Scope(cfg).run_sequence([dead, dead], seed=5)
+
+
+def test_a_soft_touch_in_one_trial_of_a_batch(touches):
+    """Batched trials may differ: the soft touch is scored as such in its trial only."""
+    from scope_torch.events import stack_events
+
+    cfg = ScopeConfig(**FAST)
+    seq = [stack_events([touches[0], touches[2]]), stack_events([touches[1], _soft(touches[1])])]
+    r = Scope(cfg).run_sequence(seq, seed=1)
+    assert r.posterior["used"].tolist() == [True, True]
+    roles = Scope(cfg)._touch_roles(seq)
+    assert roles["full"].tolist() == [[True, True], [True, False]]
+    assert roles["geo"].tolist() == [[False, False], [False, True]]
