@@ -433,7 +433,7 @@ def read_scope_bag(
         names is missing or has another / an undecodable type, a window lies outside the
         recording or has no contact force, the config lacks a key. ImportError: no rosbags.
     """
-    from ..sim.noise import SensorNoise
+    from ..calibration import sigma_floor
 
     if reduce not in ("mean", "start"):
         raise ValueError(f"reduce must be 'mean' or 'start', got {reduce!r}")
@@ -449,7 +449,7 @@ def read_scope_bag(
     _rosbags()
     cfg = load_config(config)
     floor = (
-        SensorNoise().floor_var.numpy()
+        sigma_floor().numpy()
         if floor_var is None
         else np.broadcast_to(np.asarray(floor_var, dtype=np.float64), (6,))
     )

@@ -25,6 +25,8 @@ from dataclasses import asdict, dataclass, replace
 
 import torch
 
+from ..calibration import FLOOR_FORCE_VAR, FLOOR_TORQUE_VAR, sigma_floor
+
 __all__ = [
     "SensorNoise",
     "WindowConfig",
@@ -65,8 +67,8 @@ class SensorNoise:
 
     floor_force_var, floor_torque_var: variance added to every calibrated Sigma_m diagonal
         (N^2, (N m)^2) so that Sigma_m stays positive definite when a signal has no noise at
-        all (:meth:`noiseless`); 1e-8 N^2 (0.1 mN std) and 1e-10 (N m)^2 (0.01 mN m std),
-        negligible against any real sensor.
+        all (:meth:`noiseless`); default :mod:`scope_torch.calibration`'s floor, the one the
+        readers of recorded data use: 1e-8 N^2 (0.1 mN std) and 1e-10 (N m)^2 (0.01 mN m std).
     """
 
     ft_force_std: float = 0.05
@@ -77,8 +79,8 @@ class SensorNoise:
     joint_torque_std: tuple[float, ...] = (0.18, 0.15, 0.15, 0.12, 0.03, 0.03, 0.03)
     joint_torque_bias_std: tuple[float, ...] = (0.5, 0.5, 0.4, 0.4, 0.1, 0.1, 0.05)
     joint_gain_std: float = 0.02
-    floor_force_var: float = 1e-8
-    floor_torque_var: float = 1e-10
+    floor_force_var: float = FLOOR_FORCE_VAR
+    floor_torque_var: float = FLOOR_TORQUE_VAR
 
     def __post_init__(self) -> None:
         for name in ("joint_torque_std", "joint_torque_bias_std"):
@@ -130,9 +132,7 @@ class SensorNoise:
     @property
     def floor_var(self) -> torch.Tensor:
         """(6,) the Sigma_m floor, float64."""
-        return torch.tensor(
-            [self.floor_force_var] * 3 + [self.floor_torque_var] * 3, dtype=torch.float64
-        )
+        return sigma_floor(self.floor_force_var, self.floor_torque_var)
 
 
 @dataclass(frozen=True)
