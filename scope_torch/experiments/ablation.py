@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -18,18 +19,18 @@ import torch
 
 from ..losses import LOSS_NAMES
 from ..scope import ScopeConfig
+from .cluster import check_chunkable
 from .common import (
     TRUTH_PROTOCOLS,
     add_common,
     add_device,
     add_objects,
+    add_scope_options,
+    command,
     formatter,
     options,
-    positive_int,
     resolve_device,
     sample_events,
-    set_threads,
-    write_json,
 )
 from .scope_rows import (
     LOSS_SHORT,
@@ -37,73 +38,13 @@ from .scope_rows import (
     PAPER_ABLATION_STD,
     eval_scope_rows,
     format_rows,
+    merge_table,
     overrides,
     paper_row,
     scope_figures,
 )
 
-__all__ = ["add_parser", "eval_ablation", "format", "run"]
-
-
-def eval_ablation(
-    trials: int = 10,
-    seed: int = 0,
-    tool: str = "wrench",
-    poker: str = "poker",
-    quiet: bool = True,
-    plot_dir: str | Path | None = None,
-    device: Any = None,
-    figures: dict[str, str] | None = None,
-    truth: str = "box",
-    **overrides: Any,
-) -> list[dict[str, Any]]:
-    """The ablation's rows (a list, one per loss combination, in the paper's order).
-
-    ``truth``: "box" (true poses uniform in the prior box) or "nominal" (the paper's protocol,
-    see ``TRUTH_PROTOCOLS``). ``overrides``: ScopeConfig fields for every row.
-
-    ``plot_dir``: write ``ablation.png`` (every row beside the paper's) and, for the row with
-    all three losses (the paper's main experiment), ``results.png`` and ``pose_samples.png``;
-    their paths go into ``figures`` when a dict is given.
-    """
-    combos = [c for r in (1, 2, 3) for c in itertools.combinations(LOSS_NAMES, r)]
-    order = [c for c in PAPER_ABLATION if c in combos]
-    events = sample_events(trials, seed, tool, poker, quiet, device, truth)
-    kept: list = []
-    full = order.index(tuple(LOSS_NAMES))
-    rows = eval_scope_rows(
-        events,
-        [ScopeConfig(losses=c, **overrides) for c in order],
-        seed,
-        quiet,
-        results=kept if plot_dir is not None else None,
-        keep={full},
-        desc="ablation rows",
-        device=device,
-    )
-    for c, row in zip(order, rows, strict=True):
-        row["losses"] = [LOSS_SHORT[x] for x in c]
-        row["paper"], row["paper_std"] = paper_row(PAPER_ABLATION[c], PAPER_ABLATION_STD[c])
-    if plot_dir is not None:
-        from ..viz import plot_rows  # matplotlib: only when figures are asked for
-
-        Path(plot_dir).mkdir(parents=True, exist_ok=True)
-        figs = {
-            "ablation": str(
-                plot_rows(
-                    rows,
-                    [", ".join(r["losses"]) for r in rows],
-                    Path(plot_dir) / "ablation.png",
-                    f"SCOPE ablation, simulator ({trials} trials, seed {seed}) vs paper "
-                    "(real robot, 10 trials)",
-                )
-            )
-        }
-        for _i, res, init in kept:
-            figs.update(scope_figures(res, events, plot_dir, init))
-        if figures is not None:
-            figures.update(figs)
-    return rows
+__all__ = ["add_parser", "format", "merge", "run"]
 
 
 def run(
@@ -119,23 +60,54 @@ def run(
     plot_dir: str | Path | None = None,
     device: Any = None,
     quiet: bool = True,
+    first: int = 0,
 ) -> dict[str, Any]:
-    """The ablation as a JSON-ready dict: ``rows`` from :func:`eval_ablation` with the seed,
-    the trials, the options (``overrides``: the ScopeConfig fields set) and the figures."""
+    """The ablation as a JSON-ready dict: one row per loss combination (the paper's order) on
+    the same simulated trials and the same SCOPE seed, with the seed, the trials, the options
+    (``overrides``: the ScopeConfig fields set) and the figures.
+
+    ``truth``: "box" (true poses uniform in the prior box) or "nominal" (the paper's protocol,
+    see ``TRUTH_PROTOCOLS``). ``plot_dir``: ``ablation.png`` (every row beside the paper's) and,
+    for the row with all three losses (the paper's main experiment), ``results.png`` and
+    ``pose_samples.png``. ``first``: the trials ``first .. first + trials - 1`` of the run (one
+    chunk, :mod:`.cluster`): their events are those of the whole run, SCOPE's stream is seeded
+    with ``seed + first``.
+    """
     ov = overrides(n_os=n_os, n_cs=n_cs, n_clp=n_clp, n_opp=n_opp)
-    figs: dict[str, str] = {}
-    rows = eval_ablation(
-        trials,
-        seed,
-        tool=tool,
-        poker=poker,
-        quiet=quiet,
-        plot_dir=plot_dir,
+    combos = [c for r in (1, 2, 3) for c in itertools.combinations(LOSS_NAMES, r)]
+    order = [c for c in PAPER_ABLATION if c in combos]
+    events = sample_events(trials, seed, tool, poker, quiet, device, truth, first)
+    kept: list = []
+    full = order.index(tuple(LOSS_NAMES))
+    rows = eval_scope_rows(
+        events,
+        [ScopeConfig(losses=c, **ov) for c in order],
+        seed + first,
+        quiet,
+        results=kept if plot_dir is not None else None,
+        keep={full},
+        desc="ablation rows",
         device=device,
-        figures=figs,
-        truth=truth,
-        **ov,
     )
+    for c, row in zip(order, rows, strict=True):
+        row["losses"] = [LOSS_SHORT[x] for x in c]
+        row["paper"], row["paper_std"] = paper_row(PAPER_ABLATION[c], PAPER_ABLATION_STD[c])
+    figs: dict[str, str] = {}
+    if plot_dir is not None:
+        from ..viz import plot_rows  # matplotlib: only when figures are asked for
+
+        Path(plot_dir).mkdir(parents=True, exist_ok=True)
+        figs["ablation"] = str(
+            plot_rows(
+                rows,
+                [", ".join(r["losses"]) for r in rows],
+                Path(plot_dir) / "ablation.png",
+                f"SCOPE ablation, simulator ({trials} trials, seed {seed}) vs paper "
+                "(real robot, 10 trials)",
+            )
+        )
+        for _i, res, init in kept:
+            figs.update(scope_figures(res, events, plot_dir, init))
     return {
         "experiment": "ablation",
         "trials": int(trials),
@@ -152,6 +124,10 @@ def run(
         "rows": rows,
         "figures": figs,
     }
+
+
+#: the chunks of one run merged (:mod:`.cluster`)
+merge = merge_table
 
 
 def format(res: dict[str, Any]) -> str:  # noqa: A001 - the experiments' common interface
@@ -187,35 +163,29 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="true in-hand poses uniform in the prior box, or the nominal grasp in every trial "
         "(the paper's protocol)",
     )
-    s.add_argument("--n-os", type=positive_int, default=None, help="override N_os (iterations)")
-    s.add_argument("--n-cs", type=positive_int, default=None, help="override N_cs (CPFGrasp steps)")
-    s.add_argument(
-        "--n-clp", type=positive_int, default=None, help="override N_clp (contact particles)"
-    )
-    s.add_argument(
-        "--n-opp", type=positive_int, default=None, help="override N_opp (pose particles)"
-    )
+    add_scope_options(s)
     s.add_argument("--plot", default=None, help="folder for the figures")
     s.set_defaults(func=_cmd)
     return s
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    set_threads(args.threads)
-    res = run(
-        args.trials,
-        args.seed,
-        tool=args.tool,
-        poker=args.poker,
-        truth=args.truth,
-        n_os=args.n_os,
-        n_cs=args.n_cs,
-        n_clp=args.n_clp,
-        n_opp=args.n_opp,
-        plot_dir=args.plot,
-        device=resolve_device(args.device),
-        quiet=args.quiet,
+    check_chunkable(args, plot=args.plot)
+    return command(
+        args,
+        sys.modules[__name__],
+        dict(
+            trials=args.trials,
+            seed=args.seed,
+            tool=args.tool,
+            poker=args.poker,
+            truth=args.truth,
+            n_os=args.n_os,
+            n_cs=args.n_cs,
+            n_clp=args.n_clp,
+            n_opp=args.n_opp,
+            plot_dir=args.plot,
+            device=resolve_device(args.device),
+            quiet=args.quiet,
+        ),
     )
-    print(format(res))
-    write_json(args.json, res)
-    return 0

@@ -1,6 +1,8 @@
 """What the experiments share: CLI errors and option types, the ``--seed/--json/--quiet/--threads``
-options, the device and thread settings, JSON output, messages on stderr, and the simulated
-dual-arm trials of the SCOPE evaluations (``TRUTH_PROTOCOLS``).
+options (and ``--ray/--chunk``, :mod:`.cluster`), SCOPE's ``--n-os/--n-cs/--n-clp/--n-opp``
+overrides, the experiment-command body (:func:`command`), the device and thread settings, JSON
+output, messages on stderr, and the simulated dual-arm trials of the SCOPE evaluations
+(``TRUTH_PROTOCOLS``).
 
 Nothing here imports an experiment; every experiment may import this.
 """
@@ -27,6 +29,8 @@ __all__ = [
     "add_common",
     "add_device",
     "add_objects",
+    "add_scope_options",
+    "command",
     "cpu",
     "generator",
     "json_ready",
@@ -174,16 +178,18 @@ def sample_events(
     quiet: bool = True,
     device: Any = None,
     truth: str = "box",
+    first: int = 0,
 ) -> Any:
-    """``trials`` simulated dual-arm events (stream ``seed``) under the truth protocol
-    ``truth`` (see ``TRUTH_PROTOCOLS``), moved to ``device`` when it is not the CPU."""
+    """``trials`` simulated dual-arm events (stream ``seed``, events ``first ..``) under the
+    truth protocol ``truth`` (see ``TRUTH_PROTOCOLS``), moved to ``device`` when it is not the
+    CPU."""
     from .. import sim
 
     if truth not in TRUTH_PROTOCOLS:
         raise ValueError(f"truth must be one of {sorted(TRUTH_PROTOCOLS)}, got {truth!r}")
     t0 = time.perf_counter()
     ev = sim.sample_dual_arm_events(
-        trials, seed=seed, tool=tool, poker=poker, **TRUTH_PROTOCOLS[truth]
+        trials, seed=seed, tool=tool, poker=poker, first=first, **TRUTH_PROTOCOLS[truth]
     )
     log(quiet, f"sampled {trials} events in {time.perf_counter() - t0:.1f} s")
     if device is not None and torch.device(device).type != "cpu":
@@ -193,10 +199,14 @@ def sample_events(
 
 # ------------------------------------------------------------------------------ options
 def add_common(
-    s: argparse.ArgumentParser, seed_default: int = 0, trials_default: int | None = 10
+    s: argparse.ArgumentParser,
+    seed_default: int = 0,
+    trials_default: int | None = 10,
+    chunks: bool | None = None,
 ) -> None:
     """``--trials`` (unless ``trials_default`` is None), ``--seed``, ``--json``, ``--quiet``,
-    ``--threads``."""
+    ``--threads``; ``--ray`` and ``--chunk`` (:mod:`.cluster`) when ``chunks`` (default: when
+    there is ``--trials``)."""
     if trials_default is not None:
         s.add_argument(
             "--trials", type=positive_int, default=trials_default, help="simulated trials"
@@ -210,6 +220,67 @@ def add_common(
         default=None,
         help="torch intra-op threads (default: torch's default)",
     )
+    if chunks if chunks is not None else trials_default is not None:
+        from .cluster import add_chunk_options
+
+        add_chunk_options(s, "trials" if trials_default is not None else "events")
+
+
+#: SCOPE's overrides on the command line: option -> help
+_SCOPE_OPTIONS = {
+    "n_os": "override N_os (iterations)",
+    "n_cs": "override N_cs (CPFGrasp steps)",
+    "n_clp": "override N_clp (contact particles)",
+    "n_opp": "override N_opp (pose particles)",
+}
+
+
+def add_scope_options(s: argparse.ArgumentParser, *names: str) -> None:
+    """``--n-os``, ``--n-cs``, ``--n-clp``, ``--n-opp`` (those in ``names``; all when none is
+    named): ScopeConfig overrides, default None (the config's own)."""
+    for name in names or tuple(_SCOPE_OPTIONS):
+        s.add_argument(
+            f"--{name.replace('_', '-')}",
+            type=positive_int,
+            default=None,
+            help=_SCOPE_OPTIONS[name],
+        )
+
+
+def command(
+    args: argparse.Namespace,
+    module: Any,
+    kw: dict[str, Any],
+    count_key: str = "trials",
+    chunked: bool = True,
+) -> int:
+    """The experiment commands' body: threads (``--threads``), ``module.run(**kw)`` (chunked,
+    on Ray with ``--ray``, when ``--ray`` or ``--chunk`` is given and ``chunked``:
+    :func:`.cluster.chunked`, merged by ``module.merge`` where it has one), ``module.format``
+    on stdout, the JSON (``--json``). Exit status 0, or 1 when chunks failed (the result holds
+    the finished ones and names the missing, ``chunking``)."""
+    set_threads(getattr(args, "threads", None))
+    failed: list = []
+    address, chunk = getattr(args, "ray", None), getattr(args, "chunk", None)
+    if not chunked or (address is None and chunk is None):
+        res = module.run(**kw)
+        failed = list(res.get("chunking", {}).get("failed") or [])
+    else:
+        from .cluster import chunked
+
+        res, failed = chunked(
+            module.run,
+            kw,
+            address=address,
+            chunk=chunk,
+            quiet=bool(getattr(args, "quiet", False)),
+            merge=getattr(module, "merge", None),
+            count_key=count_key,
+        )
+    if not failed or res.get("chunking", {}).get("chunks"):
+        print(module.format(res))
+    write_json(getattr(args, "json", None), res)
+    return 1 if failed else 0
 
 
 def add_device(s: argparse.ArgumentParser) -> None:

@@ -9,6 +9,7 @@ figure, the seed and options.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -18,20 +19,20 @@ import torch
 from .. import sim
 from ..cpf import CPFConfig, CPFGrasp
 from ..objects import known_objects
+from .cluster import check_chunkable
 from .common import (
     add_common,
     add_device,
+    command,
     formatter,
     generator,
     on_device,
     options,
     positive_int,
     resolve_device,
-    set_threads,
-    write_json,
 )
 
-__all__ = ["CONSISTENT_COST", "PAPER_CPFGRASP_MM", "add_parser", "format", "run"]
+__all__ = ["CONSISTENT_COST", "PAPER_CPFGRASP_MM", "add_parser", "format", "merge", "run"]
 
 #: the paper's CPFGrasp result on the real robot: mean and std of the error, mm
 PAPER_CPFGRASP_MM = (4.36, 0.8)
@@ -49,18 +50,24 @@ def run(
     noise: Any = None,
     plot_dir: str | Path | None = None,
     device: Any = None,
+    first: int = 0,
 ) -> dict[str, Any]:
     """The paper's CPFGrasp experiment on the simulator: known grasp, fixed poker on an FT
-    sensor; error = distance from the weighted-mean (and the best) particle to the truth."""
+    sensor; error = distance from the weighted-mean (and the best) particle to the truth.
+
+    ``first``: the trials ``first .. first + trials - 1`` of the run (one chunk,
+    :mod:`.cluster`): their events are those of the whole run, the filter's stream is seeded
+    with ``seed + first``; ``inconsistent_trials`` are indices into the chunk."""
     cfg = config or CPFConfig()
-    events = sim.sample_poke_events(trials, seed=seed, obj=obj, noise=noise)
+    events = sim.sample_poke_events(trials, seed=seed, obj=obj, noise=noise, first=first)
     meas, T_true = events.measurement, events.truth.T_ee_obj
     truth_pt = events.truth.contact_point
     if device is not None and torch.device(device).type != "cpu":
         meas, T_true, truth_pt = meas.to(device=device), T_true.to(device), truth_pt.to(device)
     cpf = CPFGrasp(CPFConfig(**{**cfg.__dict__, "record_history": plot_dir is not None}))
     t0 = time.perf_counter()
-    bel = on_device(lambda: cpf.run(meas, T_ee_obj=T_true, generator=generator(seed)), device)
+    gen = generator(seed + first)
+    bel = on_device(lambda: cpf.run(meas, T_ee_obj=T_true, generator=gen), device)
     elapsed = time.perf_counter() - t0
     mean_err = (bel.mean_point() - truth_pt).norm(dim=-1).cpu() * 1000
     best_err = (bel.best_point() - truth_pt).norm(dim=-1).cpu() * 1000
@@ -112,6 +119,37 @@ def run(
     return out
 
 
+def merge(done: list[tuple[int, int, dict[str, Any]]]) -> dict[str, Any]:
+    """The chunks ``[(first, trials, result)]`` of one run (:func:`run` with ``first=``) as
+    that run's result: per-trial rows concatenated, the statistics over all of them,
+    ``inconsistent_trials`` as indices of the run, ``elapsed_s`` summed."""
+    out = dict(done[0][2])
+    per = [p for _, _, r in done for p in r["per_trial"]]
+    n = len(per)
+    mean_err = torch.tensor([p["mean_error_mm"] for p in per], dtype=torch.float64)
+    bad_pos, bad, at = [], [], 0  # inconsistent trials: rows of `per`, trials of the run
+    for a, k, r in done:
+        bad_pos += [at + i for i in r["inconsistent_trials"]]
+        bad += [a + i for i in r["inconsistent_trials"]]
+        at += k
+    good = torch.tensor([i not in bad_pos for i in range(n)])
+    out.update(
+        trials=n,
+        mean_error_mm=float(mean_err.mean()),
+        std_error_mm=float(mean_err.std()) if n > 1 else 0.0,
+        median_error_mm=float(mean_err.median()),
+        best_particle_error_mm=float(
+            torch.tensor([p["best_error_mm"] for p in per], dtype=torch.float64).mean()
+        ),
+        spread_mm=float(torch.tensor([p["spread_mm"] for p in per], dtype=torch.float64).mean()),
+        inconsistent_trials=bad,
+        mean_error_mm_consistent=float(mean_err[good].mean()) if bool(good.any()) else None,
+        per_trial=per,
+        elapsed_s=sum(r["elapsed_s"] for _, _, r in done),
+    )
+    return out
+
+
 def format(res: dict[str, Any]) -> str:  # noqa: A001 - the experiments' common interface
     """The result of :func:`run` as text."""
     p = res["paper"]
@@ -132,6 +170,8 @@ def format(res: dict[str, Any]) -> str:  # noqa: A001 - the experiments' common 
             " (chi^2, 3 dof, 99.9%): the filter found no contact that explains the wrench; "
             f"mean error without them {res['mean_error_mm_consistent']:.2f} mm"
         )
+    if "figure" in res:
+        lines.append(f"figure: {res['figure']}")
     return "\n".join(lines)
 
 
@@ -158,23 +198,21 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    set_threads(args.threads)
-    device = resolve_device(args.device)
+    check_chunkable(args, plot=args.plot)
     kw = {}
     if args.n_cs is not None:
         kw["n_steps"] = args.n_cs
     if args.n_clp is not None:
         kw["n_particles"] = args.n_clp
-    res = run(
-        args.trials,
-        args.seed,
-        obj=args.object,
-        config=CPFConfig(**kw),
-        plot_dir=args.plot,
-        device=device,
+    return command(
+        args,
+        sys.modules[__name__],
+        dict(
+            trials=args.trials,
+            seed=args.seed,
+            obj=args.object,
+            config=CPFConfig(**kw),
+            plot_dir=args.plot,
+            device=resolve_device(args.device),
+        ),
     )
-    print(format(res))
-    if "figure" in res:
-        print(f"figure: {res['figure']}")
-    write_json(args.json, res)
-    return 0

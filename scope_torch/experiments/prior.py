@@ -10,6 +10,7 @@ and options.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -22,17 +23,17 @@ from ..scope import Scope, ScopeConfig
 from .common import (
     add_common,
     add_objects,
+    add_scope_options,
+    command,
     formatter,
     log,
     options,
     positive_int,
     sample_events,
-    set_threads,
-    write_json,
 )
-from .scope_rows import COLUMNS, overrides, summary_row
+from .scope_rows import COLUMNS, merge_rows, overrides, summary_row
 
-__all__ = ["add_parser", "format", "run", "uniform_nll"]
+__all__ = ["add_parser", "format", "merge", "run", "uniform_nll"]
 
 
 def uniform_nll(prior: UniformBoxPrior, data: PriorDataset) -> float:
@@ -53,6 +54,7 @@ def run(
     eta_prior: float = 0.0,
     tool: str = "wrench",
     poker: str = "poker",
+    first: int = 0,
     **scope_overrides: Any,
 ) -> dict[str, Any]:
     """SCOPE from the uniform box vs from the learned prior on held-out simulated events.
@@ -62,6 +64,9 @@ def run(
     (``n_opp``, ``eta_prior`` and ``scope_overrides``) and the same SCOPE seed. Returns
     ``{"uniform": row, "learned": row, "trials": n, "nll_truth": {...}, ...}`` with rows from
     :func:`~scope_torch.experiments.scope_rows.summary_row` (plus "elapsed_s").
+    ``first``: the trials ``first .. first + trials - 1`` of the run (one chunk,
+    :mod:`.cluster`): their events are those of the whole run, SCOPE's stream is seeded with
+    ``seed + first``.
     """
     model = checkpoint if isinstance(checkpoint, MDNPrior) else load_prior(checkpoint)
     streams = [tuple(s) for s in getattr(model, "extra", {}).get("streams", [])]
@@ -70,12 +75,12 @@ def run(
             f"evaluation seed {seed} is one of the prior's training streams {streams}: not held out"
         )
     model.eval()
-    events = sample_events(trials, seed, tool, poker, quiet)
+    events = sample_events(trials, seed, tool, poker, quiet, first=first)
     cfg = ScopeConfig(n_opp=n_opp, eta_prior=eta_prior, **scope_overrides)
     out: dict[str, Any] = {"trials": int(trials), "seed": int(seed), "n_opp": int(n_opp)}
     for name, prior in (("uniform", None), ("learned", model)):
         t = time.perf_counter()
-        res = Scope(cfg, prior=prior).run_batch(events, seed=seed)
+        res = Scope(cfg, prior=prior).run_batch(events, seed=seed + first)
         el = time.perf_counter() - t
         row = summary_row(metrics.pose_errors(res, events.truth), res.radius_of_gyration)
         row["elapsed_s"] = el
@@ -96,6 +101,23 @@ def run(
         overrides=dict(scope_overrides),
         threads=torch.get_num_threads(),
     )
+    return out
+
+
+def merge(done: list[tuple[int, int, dict[str, Any]]]) -> dict[str, Any]:
+    """The chunks ``[(first, trials, result)]`` of one run as that run's result: the rows
+    merged (:func:`~.scope_rows.merge_rows`), the learned prior's NLL (a mean over events) as
+    the trial-weighted mean, the E_agg ratio recomputed."""
+    out = dict(done[0][2])
+    n = sum(k for _, k, _ in done)
+    out["trials"] = n
+    for name in ("uniform", "learned"):
+        out[name] = merge_rows([(k, r[name]) for _, k, r in done])
+    out["nll_truth"] = {
+        "uniform": out["nll_truth"]["uniform"],
+        "learned": sum(k * r["nll_truth"]["learned"] for _, k, r in done) / n,
+    }
+    out["e_agg_ratio"] = out["learned"]["e_agg"] / max(out["uniform"]["e_agg"], 1e-12)
     return out
 
 
@@ -137,11 +159,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     add_common(s, seed_default=10_000)
     add_objects(s)
     s.add_argument("--n-opp", type=positive_int, default=5, help="N_opp (pose particles)")
-    s.add_argument("--n-os", type=positive_int, default=None, help="override N_os (iterations)")
-    s.add_argument("--n-cs", type=positive_int, default=None, help="override N_cs (CPFGrasp steps)")
-    s.add_argument(
-        "--n-clp", type=positive_int, default=None, help="override N_clp (contact particles)"
-    )
+    add_scope_options(s, "n_os", "n_cs", "n_clp")
     s.add_argument(
         "--eta-prior", type=float, default=0.0, help="weight of the prior in the pair scores"
     )
@@ -150,9 +168,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    set_threads(args.threads)
-    res = run(
-        args.checkpoint,
+    kw = dict(
+        checkpoint=args.checkpoint,
         trials=args.trials,
         seed=args.seed,
         n_opp=args.n_opp,
@@ -162,6 +179,4 @@ def _cmd(args: argparse.Namespace) -> int:
         poker=args.poker,
         **overrides(n_os=args.n_os, n_cs=args.n_cs, n_clp=args.n_clp),
     )
-    print(format(res))
-    write_json(args.json, res)
-    return 0
+    return command(args, sys.modules[__name__], kw)

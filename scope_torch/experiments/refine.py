@@ -9,6 +9,7 @@ refinement's wall time), the refinement objective before / after, the seed and o
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from typing import Any
 
@@ -20,17 +21,17 @@ from ..scope import Scope, ScopeConfig
 from .common import (
     add_common,
     add_objects,
+    add_scope_options,
+    command,
     formatter,
     log,
     options,
     positive_int,
     sample_events,
-    set_threads,
-    write_json,
 )
-from .scope_rows import COLUMNS, overrides, summary_row
+from .scope_rows import COLUMNS, merge_rows, overrides, summary_row
 
-__all__ = ["add_parser", "format", "run"]
+__all__ = ["add_parser", "format", "merge", "run"]
 
 
 def run(
@@ -41,6 +42,7 @@ def run(
     tool: str = "wrench",
     poker: str = "poker",
     repeats: int = 1,
+    first: int = 0,
     **scope_overrides: Any,
 ) -> dict[str, Any]:
     """SCOPE without and with refinement on the SAME simulated trials and the same seed.
@@ -53,12 +55,14 @@ def run(
     ``refine_s``: the wall time of the refinement (SCOPE's per-iteration ``refine_s`` history
     entries where it records them; else the refined wall time minus the base wall time of the
     same repeat, never below 0), fastest repeat.
-    ``scope_overrides``: ScopeConfig fields of both runs.
+    ``scope_overrides``: ScopeConfig fields of both runs. ``first``: the trials ``first ..
+    first + trials - 1`` of the run (one chunk, :mod:`.cluster`): their events are those of the
+    whole run, SCOPE's stream is seeded with ``seed + first``.
     """
     rc = refine_config or RefineConfig()
     if not isinstance(rc, RefineConfig):
         raise TypeError(f"refine_config must be a RefineConfig, got {type(rc).__name__}")
-    events = sample_events(trials, seed, tool, poker, quiet)
+    events = sample_events(trials, seed, tool, poker, quiet, first=first)
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise ValueError(f"repeats must be an integer >= 1, got {repeats!r}")
     out: dict[str, Any] = {"trials": int(trials), "seed": int(seed), "repeats": repeats}
@@ -69,7 +73,7 @@ def run(
     added: list[float] = []  # per repeat: refined wall time - base wall time
     for name, cfg in runs:
         t = time.perf_counter()
-        res = Scope(cfg).run_batch(events, seed=seed)
+        res = Scope(cfg).run_batch(events, seed=seed + first)
         el = time.perf_counter() - t
         if name == "base":
             base_el = el
@@ -103,6 +107,26 @@ def run(
     out["options"] = options(
         tool=tool, poker=poker, overrides=dict(scope_overrides), threads=torch.get_num_threads()
     )
+    return out
+
+
+def merge(done: list[tuple[int, int, dict[str, Any]]]) -> dict[str, Any]:
+    """The chunks ``[(first, trials, result)]`` of one run as that run's result: the rows
+    merged (:func:`~.scope_rows.merge_rows`: wall times summed), the refinement objective and
+    share improved as trial-weighted means, ``refine_s`` summed, the ratios recomputed."""
+    out = dict(done[0][2])
+    ws = [k for _, k, _ in done]
+    n = sum(ws)
+    out["trials"] = n
+    for name in ("base", "refined"):
+        out[name] = merge_rows([(k, r[name]) for _, k, r in done])
+    for key in ("refine_score_before", "refine_score_after", "refine_improved_fraction"):
+        if key in out:
+            out[key] = sum(k * r[key] for _, k, r in done) / n
+    out["time_ratio"] = out["refined"]["elapsed_s"] / max(out["base"]["elapsed_s"], 1e-12)
+    out["refine_s"] = sum(r["refine_s"] for _, _, r in done)
+    out["refine_s_per_trial"] = out["refine_s"] / max(n, 1)
+    out["e_agg_ratio"] = out["refined"]["e_agg"] / max(out["base"]["e_agg"], 1e-12)
     return out
 
 
@@ -148,14 +172,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     add_common(s)
     add_objects(s)
-    s.add_argument("--n-os", type=positive_int, default=None, help="override N_os (iterations)")
-    s.add_argument("--n-cs", type=positive_int, default=None, help="override N_cs (CPFGrasp steps)")
-    s.add_argument(
-        "--n-clp", type=positive_int, default=None, help="override N_clp (contact particles)"
-    )
-    s.add_argument(
-        "--n-opp", type=positive_int, default=None, help="override N_opp (pose particles)"
-    )
+    add_scope_options(s)
     s.add_argument(
         "--repeats",
         type=positive_int,
@@ -167,17 +184,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    set_threads(args.threads)
     ov = overrides(n_os=args.n_os, n_cs=args.n_cs, n_clp=args.n_clp, n_opp=args.n_opp)
-    res = run(
-        args.trials,
-        args.seed,
+    kw = dict(
+        trials=args.trials,
+        seed=args.seed,
         quiet=args.quiet,
         tool=args.tool,
         poker=args.poker,
         repeats=args.repeats,
         **ov,
     )
-    print(format(res))
-    write_json(args.json, res)
-    return 0
+    return command(args, sys.modules[__name__], kw)

@@ -8,6 +8,8 @@ options), :func:`format` prints it. The trials come from :mod:`scope_torch.sim.l
 
 from __future__ import annotations
 
+import math
+import sys
 import time
 from typing import Any
 
@@ -19,9 +21,17 @@ from ..observer import window_residual
 from ..robot import load_robot
 from ..sim.link_contacts import residual_series, sample_link_contacts
 from ..sim.noise import SensorNoise, WindowConfig
-from .common import add_common, formatter, set_threads, write_json
+from .common import add_common, command, formatter
 
-__all__ = ["EVAL_LINKS", "MEASUREMENTS", "add_parser", "default_eval_config", "format", "run"]
+__all__ = [
+    "EVAL_LINKS",
+    "MEASUREMENTS",
+    "add_parser",
+    "default_eval_config",
+    "format",
+    "merge",
+    "run",
+]
 
 #: links of the default evaluation: those with >= 5 joints before them (see
 #: :mod:`scope_torch.cpf_robot`: their contacts are observable from the joint torques)
@@ -78,6 +88,7 @@ def run(
     noise_process: str = "white",
     window_sigma: str = "sem",
     observer_gain: float = 50.0,
+    first: int = 0,
 ) -> dict[str, Any]:
     """The robot-link CPF on simulated single contacts (one batched run over all trials).
 
@@ -132,7 +143,7 @@ def run(
     if noise_std is None:
         noise_std = noise.joint_torque_std
     cfg = config or default_eval_config(measurement, noise, window_sigma)
-    gen = torch.Generator().manual_seed(int(seed))
+    gen = torch.Generator().manual_seed(int(seed) + int(first))
     q, tlinks, x, _nrm, f, tau = sample_link_contacts(
         robot, trials, gen, tuple(links), force_range, mu_true, gripper_width
     )
@@ -226,6 +237,56 @@ def run(
     }
 
 
+def merge(done: list[tuple[int, int, dict[str, Any]]]) -> dict[str, Any]:
+    """The chunks ``[(first, trials, result)]`` of one run as that run's result: per-trial
+    rows concatenated and the statistics recomputed from them (per link too); the per-joint
+    ``sigma_tau_mean`` (a mean) and ``measurement_error_rms`` (an rms) and the spread (a mean)
+    over all trials; ``elapsed_s`` summed."""
+    out = dict(done[0][2])
+    ws = [k for _, k, _ in done]
+    n = sum(ws)
+    per = [p for _, _, r in done for p in r["per_trial"]]
+    mean_err = torch.tensor([p["mean_error_cm"] for p in per], dtype=torch.float64)
+    best_err = torch.tensor([p["best_error_cm"] for p in per], dtype=torch.float64)
+    ok = [p["map_link"] == p["link"] for p in per]
+    per_link: dict[str, float] = {}
+    per_link_detail: dict[str, dict[str, float]] = {}
+    for ln in out["links"]:
+        sel = torch.tensor([p["link"] == ln for p in per])
+        if bool(sel.any()):
+            per_link[ln] = float(mean_err[sel].mean())
+            per_link_detail[ln] = {
+                "trials": int(sel.sum()),
+                "mean_error_cm": float(mean_err[sel].mean()),
+                "median_error_cm": float(mean_err[sel].median()),
+                "best_error_cm": float(best_err[sel].mean()),
+                "link_accuracy": float(np.mean([o for o, s in zip(ok, sel, strict=True) if s])),
+            }
+
+    def joint_mean(key: str, square: bool = False) -> list[float]:
+        cols = zip(*(r[key] for _, _, r in done), strict=True)
+        if square:
+            return [math.sqrt(sum(w * v * v for w, v in zip(ws, c, strict=True)) / n) for c in cols]
+        return [sum(w * v for w, v in zip(ws, c, strict=True)) / n for c in cols]
+
+    out.update(
+        trials=n,
+        sigma_tau_mean=joint_mean("sigma_tau_mean"),
+        measurement_error_rms=joint_mean("measurement_error_rms", square=True),
+        mean_error_cm=float(mean_err.mean()),
+        median_error_cm=float(mean_err.median()),
+        std_error_cm=float(mean_err.std()) if n > 1 else 0.0,
+        best_particle_error_cm=float(best_err.mean()),
+        link_accuracy=float(np.mean(ok)),
+        spread_cm=sum(w * r["spread_cm"] for w, (_, _, r) in zip(ws, done, strict=True)) / n,
+        per_link=per_link,
+        per_link_detail=per_link_detail,
+        per_trial=per,
+        elapsed_s=sum(r["elapsed_s"] for _, _, r in done),
+    )
+    return out
+
+
 def format(res: dict[str, Any]) -> str:  # noqa: A001 - the experiments' common interface
     """A text table of :func:`run`'s result."""
     ns = res["noise_std"]
@@ -289,10 +350,10 @@ def add_parser(subparsers: Any) -> Any:
 
 
 def _cmd(args: Any) -> int:
-    set_threads(args.threads)
-    res = run(
-        args.trials, args.seed, measurement=args.measurement, noise_process=args.noise_process
+    kw = dict(
+        trials=args.trials,
+        seed=args.seed,
+        measurement=args.measurement,
+        noise_process=args.noise_process,
     )
-    print(format(res))
-    write_json(args.json, res)
-    return 0
+    return command(args, sys.modules[__name__], kw)

@@ -35,6 +35,7 @@ __all__ = [
     "eval_scope_rows",
     "extended_grid",
     "format_rows",
+    "merge_rows",
     "overrides",
     "paper_row",
     "scope_figures",
@@ -187,6 +188,52 @@ def eval_scope_rows(
         if results is not None and (keep is None or i in keep):
             results.append((i, res, dict(scope.init_xzt) or None))
     return rows
+
+
+def merge_rows(parts: list[tuple[int, dict[str, Any]]]) -> dict[str, Any]:
+    """One row (:func:`summary_row`, with or without :func:`eval_scope_rows`' ``per_trial``)
+    from the same row of several chunks of trials, given as ``[(trials, row)]``: per-trial
+    lists concatenated; each column's mean and std over all trials (from the per-trial values
+    where the row has them, else pooled from the chunks' means and stds,
+    :func:`.cluster.pool`); E_agg, linear in the column means, the trial-weighted mean of the
+    chunks'; ``elapsed_s`` (``elapsed_all_s`` per repeat) summed; the rest the first chunk's."""
+    from .cluster import pool
+
+    rows = [r for _, r in parts]
+    ws = [w for w, _ in parts]
+    out = dict(rows[0])
+    for c in COLUMNS:
+        if all("per_trial" in r for r in rows):
+            v = torch.tensor([x for r in rows for x in r["per_trial"][c]], dtype=torch.float64)
+            out[c] = {"mean": float(v.mean()), "std": float(v.std()) if v.numel() > 1 else 0.0}
+        else:
+            m, sd = pool([(w, r[c]["mean"], r[c]["std"]) for w, r in parts])
+            out[c] = {"mean": m, "std": sd}
+    if "per_trial" in out:
+        out["per_trial"] = {c: [x for r in rows for x in r["per_trial"][c]] for c in COLUMNS}
+    out["e_agg"] = sum(w * r["e_agg"] for w, r in parts) / sum(ws)
+    out["e_agg_per_trial"] = [x for r in rows for x in r["e_agg_per_trial"]]
+    if "elapsed_s" in out:
+        out["elapsed_s"] = sum(r["elapsed_s"] for r in rows)
+    if "elapsed_all_s" in out:
+        out["elapsed_all_s"] = [
+            sum(t) for t in zip(*(r["elapsed_all_s"] for r in rows), strict=True)
+        ]
+    if "trials" in out:
+        out["trials"] = sum(ws)
+    return out
+
+
+def merge_table(done: list[tuple[int, int, dict[str, Any]]]) -> dict[str, Any]:
+    """The chunks ``[(first, trials, result)]`` of an ablation or a sweep (``{"rows": [...]}``)
+    as one run's result: :func:`merge_rows` row by row, ``trials`` summed, no figures."""
+    out = dict(done[0][2])
+    out["trials"] = sum(k for _, k, _ in done)
+    out["rows"] = [
+        merge_rows([(k, r["rows"][i]) for _, k, r in done]) for i in range(len(out["rows"]))
+    ]
+    out["figures"] = {}
+    return out
 
 
 def overrides(n_os=None, n_cs=None, n_clp=None, n_opp=None, **extra: Any) -> dict[str, Any]:

@@ -11,25 +11,26 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import sys
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from ..scope import ScopeConfig
+from .cluster import check_chunkable
 from .common import (
     TRUTH_PROTOCOLS,
     add_common,
     add_device,
     add_objects,
+    add_scope_options,
+    command,
     formatter,
     options,
-    positive_int,
     positive_ints,
     resolve_device,
     sample_events,
-    set_threads,
-    write_json,
 )
 from .scope_rows import (
     EXTENDED_N_CLP,
@@ -39,80 +40,12 @@ from .scope_rows import (
     eval_scope_rows,
     extended_grid,
     format_rows,
+    merge_table,
     overrides,
     paper_row,
 )
 
-__all__ = ["add_parser", "eval_sweep", "format", "grid_of", "run"]
-
-
-def eval_sweep(
-    trials: int = 10,
-    seed: int = 0,
-    n_clp: tuple[int, ...] = (10, 20),
-    n_opp: tuple[int, ...] = (5, 10),
-    tool: str = "wrench",
-    poker: str = "poker",
-    quiet: bool = True,
-    grid: list[tuple[int, int]] | None = None,
-    extended: bool = False,
-    plot_dir: str | Path | None = None,
-    device: Any = None,
-    figures: dict[str, str] | None = None,
-    fig_name: str = "sweep",
-    truth: str = "box",
-    **overrides: Any,
-) -> list[dict[str, Any]]:
-    """The sweep's rows (a list, one per (N_clp, N_opp)).
-
-    ``grid``: explicit (N_clp, N_opp) pairs; ``extended``: :func:`extended_grid` (the paper's
-    grid plus N_clp up to 80 and N_opp up to 40 through the paper's defaults); otherwise the
-    product ``n_clp x n_opp``. ``plot_dir``: ``{fig_name}.png`` (rows beside the paper) and,
-    with more than the 2 x 2 grid, ``{fig_name}_saturation.png`` (E_agg over N_clp and N_opp).
-    """
-    if grid is None:
-        grid = extended_grid() if extended else list(itertools.product(n_clp, n_opp))
-    for k in ("n_clp", "n_opp"):
-        overrides.pop(k, None)
-    events = sample_events(trials, seed, tool, poker, quiet, device, truth)
-    rows = eval_scope_rows(
-        events,
-        [ScopeConfig(n_clp=a, n_opp=b, **overrides) for a, b in grid],
-        seed,
-        quiet,
-        desc="sweep rows",
-        device=device,
-    )
-    for (a, b), row in zip(grid, rows, strict=True):
-        row["n_clp"], row["n_opp"] = a, b
-        if (a, b) in PAPER_SWEEP:
-            row["paper"], row["paper_std"] = paper_row(PAPER_SWEEP[(a, b)], PAPER_SWEEP_STD[(a, b)])
-    if plot_dir is not None:
-        from ..viz import plot_rows, plot_saturation  # matplotlib: only for figures
-
-        d = Path(plot_dir)
-        d.mkdir(parents=True, exist_ok=True)
-        figs = {
-            "sweep": str(
-                plot_rows(
-                    rows,
-                    [f"N_clp {r['n_clp']}, N_opp {r['n_opp']}" for r in rows],
-                    d / f"{fig_name}.png",
-                    f"SCOPE sweep, simulator ({trials} trials, seed {seed}) vs paper (real robot)",
-                )
-            )
-        }
-        if len(rows) > 4:
-            figs["saturation"] = str(
-                plot_saturation(
-                    rows,
-                    d / f"{fig_name}_saturation.png",
-                    f"E_agg over N_clp and N_opp (simulator, {trials} trials, seed {seed})",
-                )
-            )
-        if figures is not None:
-            figures.update(figs)
-    return rows
+__all__ = ["add_parser", "format", "grid_of", "merge", "run"]
 
 
 def grid_of(
@@ -144,29 +77,56 @@ def run(
     fig_name: str = "sweep",
     device: Any = None,
     quiet: bool = True,
+    first: int = 0,
 ) -> dict[str, Any]:
-    """The sweep as a JSON-ready dict: ``rows`` from :func:`eval_sweep` over ``grid`` (default
-    :func:`grid_of` ``(n_clp, n_opp, extended)``), with the seed, the trials, the options and
-    the figures."""
+    """The sweep as a JSON-ready dict: one row per (N_clp, N_opp) of ``grid`` (default
+    :func:`grid_of` ``(n_clp, n_opp, extended)``) on the same simulated trials and the same
+    SCOPE seed, with the seed, the trials, the options and the figures.
+
+    ``plot_dir``: ``{fig_name}.png`` (rows beside the paper) and, with more than the 2 x 2
+    grid, ``{fig_name}_saturation.png`` (E_agg over N_clp and N_opp). ``first``: the trials
+    ``first .. first + trials - 1`` of the run (one chunk, :mod:`.cluster`): their events are
+    those of the whole run, SCOPE's stream is seeded with ``seed + first``.
+    """
     if grid is None:
         grid = grid_of(n_clp, n_opp, extended)
     grid = [(int(a), int(b)) for a, b in grid]
     ov = overrides(n_os=n_os, n_cs=n_cs)
-    figs: dict[str, str] = {}
-    rows = eval_sweep(
-        trials,
-        seed,
-        grid=grid,
-        tool=tool,
-        poker=poker,
-        quiet=quiet,
-        plot_dir=plot_dir,
+    events = sample_events(trials, seed, tool, poker, quiet, device, truth, first)
+    rows = eval_scope_rows(
+        events,
+        [ScopeConfig(n_clp=a, n_opp=b, **ov) for a, b in grid],
+        seed + first,
+        quiet,
+        desc="sweep rows",
         device=device,
-        figures=figs,
-        fig_name=fig_name,
-        truth=truth,
-        **ov,
     )
+    for (a, b), row in zip(grid, rows, strict=True):
+        row["n_clp"], row["n_opp"] = a, b
+        if (a, b) in PAPER_SWEEP:
+            row["paper"], row["paper_std"] = paper_row(PAPER_SWEEP[(a, b)], PAPER_SWEEP_STD[(a, b)])
+    figs: dict[str, str] = {}
+    if plot_dir is not None:
+        from ..viz import plot_rows, plot_saturation  # matplotlib: only for figures
+
+        d = Path(plot_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        figs["sweep"] = str(
+            plot_rows(
+                rows,
+                [f"N_clp {r['n_clp']}, N_opp {r['n_opp']}" for r in rows],
+                d / f"{fig_name}.png",
+                f"SCOPE sweep, simulator ({trials} trials, seed {seed}) vs paper (real robot)",
+            )
+        )
+        if len(rows) > 4:
+            figs["saturation"] = str(
+                plot_saturation(
+                    rows,
+                    d / f"{fig_name}_saturation.png",
+                    f"E_agg over N_clp and N_opp (simulator, {trials} trials, seed {seed})",
+                )
+            )
     return {
         "experiment": "sweep",
         "trials": int(trials),
@@ -185,6 +145,10 @@ def run(
         "rows": rows,
         "figures": figs,
     }
+
+
+#: the chunks of one run merged (:mod:`.cluster`)
+merge = merge_table
 
 
 def _label(r: dict[str, Any]) -> str:
@@ -242,30 +206,30 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="true in-hand poses uniform in the prior box, or the nominal grasp in every trial "
         "(the paper's protocol)",
     )
-    s.add_argument("--n-os", type=positive_int, default=None, help="override N_os (iterations)")
-    s.add_argument("--n-cs", type=positive_int, default=None, help="override N_cs (CPFGrasp steps)")
+    add_scope_options(s, "n_os", "n_cs")
     s.add_argument("--plot", default=None, help="folder for the figures")
     s.set_defaults(func=_cmd)
     return s
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    set_threads(args.threads)
-    res = run(
-        args.trials,
-        args.seed,
-        n_clp=args.n_clp,
-        n_opp=args.n_opp,
-        extended=args.extended,
-        tool=args.tool,
-        poker=args.poker,
-        truth=args.truth,
-        n_os=args.n_os,
-        n_cs=args.n_cs,
-        plot_dir=args.plot,
-        device=resolve_device(args.device),
-        quiet=args.quiet,
+    check_chunkable(args, plot=args.plot)
+    return command(
+        args,
+        sys.modules[__name__],
+        dict(
+            trials=args.trials,
+            seed=args.seed,
+            n_clp=args.n_clp,
+            n_opp=args.n_opp,
+            extended=args.extended,
+            tool=args.tool,
+            poker=args.poker,
+            truth=args.truth,
+            n_os=args.n_os,
+            n_cs=args.n_cs,
+            plot_dir=args.plot,
+            device=resolve_device(args.device),
+            quiet=args.quiet,
+        ),
     )
-    print(format(res))
-    write_json(args.json, res)
-    return 0

@@ -10,6 +10,8 @@ prior`` on another seed (default 10000). JSON: the checkpoint path, losses, the 
 from __future__ import annotations
 
 import argparse
+import functools
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -24,7 +26,7 @@ from ..priors import (
     save_prior,
     train_prior,
 )
-from .common import add_common, formatter, log, options, positive_int, set_threads, write_json
+from .common import add_common, command, formatter, log, options, positive_int
 from .prior import uniform_nll
 
 __all__ = ["add_parser", "format", "run"]
@@ -42,6 +44,10 @@ def run(
     batch_size: int = 64,
     data_dir: str | Path | None = None,
     config: MDNConfig | None = None,
+    ray: str | None = None,
+    chunk: int | None = None,
+    tool: str = "wrench",
+    poker: str = "poker",
 ) -> dict[str, Any]:
     """Simulate ``events`` training events (stream ``seed``) and a validation set (stream
     ``seed + 1``), train an :class:`MDNPrior`, write it to ``out``; returns a summary dict.
@@ -49,6 +55,12 @@ def run(
     ``data_dir``: where the simulated events are saved (.npz) and reloaded from (default: next
     to ``out``). Evaluate with :func:`scope_torch.experiments.prior.run` on another seed
     (default 10_000).
+
+    ``ray`` / ``chunk``: the events are simulated in chunks of ``chunk`` events (one Ray task
+    each at address ``ray``, :func:`.cluster.run_chunks`; else one after another here): the
+    same events as in one batch (event i of a stream does not depend on the others), saved
+    without their raw sensor series. When chunks fail, the finished events are saved, nothing
+    is trained, and the result names the missing events (``chunking``).
     """
     if objective not in OBJECTIVES:
         raise ValueError(f"unknown objective {objective!r}; choose one of {OBJECTIVES}")
@@ -56,8 +68,26 @@ def run(
     out = Path(out)
     ddir = Path(data_dir) if data_dir is not None else out.parent
     n_val = val_events if val_events is not None else max(10, events // 5)
-    train = PriorDataset.simulate(events, seed=seed, path=ddir / f"prior_train_seed{seed}.npz")
-    val = PriorDataset.simulate(n_val, seed=seed + 1, path=ddir / f"prior_val_seed{seed + 1}.npz")
+    tpath = ddir / f"prior_train_seed{seed}.npz"
+    vpath = ddir / f"prior_val_seed{seed + 1}.npz"
+    if ray is None and chunk is None:
+        train = PriorDataset.simulate(events, seed=seed, path=tpath, tool=tool, poker=poker)
+        val = PriorDataset.simulate(n_val, seed=seed + 1, path=vpath, tool=tool, poker=poker)
+        chunking = None
+    else:
+        train, c1 = _simulate_chunked(events, seed, tpath, ray, chunk, quiet, tool, poker)
+        val, c2 = _simulate_chunked(n_val, seed + 1, vpath, ray, chunk, quiet, tool, poker)
+        chunking = {"chunk": c1["chunk"], "ray": ray, "train": c1, "val": c2}
+        chunking["failed"] = c1["failed"] + c2["failed"]
+        if chunking["failed"]:
+            return {
+                "checkpoint": None,
+                "events": events,
+                "val_events": n_val,
+                "seed": int(seed),
+                "data": [str(tpath), str(vpath)],
+                "chunking": chunking,
+            }
     log(quiet, f"simulated {events} + {n_val} events in {time.perf_counter() - t0:.1f} s")
     model = MDNPrior(config or MDNConfig(), seed=seed)
 
@@ -83,7 +113,7 @@ def run(
     )
     streams = train.streams + val.streams
     save_prior(model, out, extra={"objective": objective, "streams": streams, "epochs": epochs})
-    return {
+    res = {
         "checkpoint": str(out),
         "objective": objective,
         "events": events,
@@ -103,6 +133,67 @@ def run(
             config=None if config is None else repr(config),
         ),
     }
+    if chunking is not None:
+        res["chunking"] = chunking
+    return res
+
+
+def _sample_chunk(first: int, count: int, seed: int, tool: str, poker: str) -> Any:
+    """Events ``first .. first + count - 1`` of stream ``seed`` (one chunk)."""
+    from .. import sim
+
+    return sim.sample_dual_arm_events(count, seed=seed, tool=tool, poker=poker, first=first)
+
+
+def _simulate_chunked(
+    n: int,
+    seed: int,
+    path: Path,
+    address: str | None,
+    chunk: int | None,
+    quiet: bool,
+    tool: str,
+    poker: str,
+) -> tuple[PriorDataset, dict[str, Any]]:
+    """``PriorDataset.simulate(n, seed, path)`` in chunks (see :func:`run`); the dataset of
+    the finished chunks and the chunking record (``failed``: chunks with their events)."""
+    from ..events import load_events, save_events, stack_events
+    from .cluster import DEFAULT_RAY_CHUNK, run_chunks
+
+    chunk = chunk or (DEFAULT_RAY_CHUNK if address is not None else n)
+    res = run_chunks(
+        functools.partial(_sample_chunk, seed=seed, tool=tool, poker=poker),
+        n,
+        chunk,
+        address,
+        quiet,
+        lambda a, k: f"events {a}-{a + k - 1} of stream {seed}",
+    )
+    record = {
+        "chunk": int(chunk),
+        "chunks": [[a, k] for a, k, _ in res.done],
+        "missing_events": [i for a, k, _ in res.failed for i in range(a, a + k)],
+        "failed": [
+            {"first": a, "events": k, "seed": seed, "error": err} for a, k, err in res.failed
+        ],
+    }
+    if not res.done:
+        return PriorDataset.__new__(PriorDataset), record
+    batches = [b for _, _, b in res.done]
+    singles = []
+    per_event = []
+    for b in batches:
+        for i in range(len(b)):
+            singles.append(b[i])
+            per_event.append(b.info["events"][i])
+    ev = stack_events(singles)
+    shared = {k: v for k, v in batches[0].info.items() if k in ("tool", "poker", "seed", "config")}
+    ev.info = {**shared, "sampler": batches[0].info.get("sampler"), "n": len(singles)}
+    ev.info["events"] = per_event
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_events(path, ev)
+    ev = load_events(path, objects={"poker": ev.poker.object, "tool": ev.tool.object})
+    return PriorDataset(ev, [(int(seed), len(singles))]), record
 
 
 def format(res: dict[str, Any]) -> str:  # noqa: A001 - the experiments' common interface
@@ -124,21 +215,20 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     s.add_argument(
         "--objective", choices=list(OBJECTIVES), default="nll", help="training objective"
     )
-    add_common(s, trials_default=None)
+    add_common(s, trials_default=None, chunks=True)
     s.set_defaults(func=_cmd)
     return s
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    set_threads(args.threads)
-    res = run(
-        args.events,
-        args.out,
+    kw = dict(
+        events=args.events,
+        out=args.out,
         seed=args.seed,
         epochs=args.epochs,
         quiet=args.quiet,
         objective=args.objective,
+        ray=args.ray,
+        chunk=args.chunk,
     )
-    print(format(res))
-    write_json(args.json, res)
-    return 0
+    return command(args, sys.modules[__name__], kw, chunked=False)

@@ -1,0 +1,155 @@
+"""Experiments in chunks on a local Ray (2 CPUs): the same per-trial results as the serial
+chunked run, merges that agree with statistics recomputed from the per-trial values, chunks
+whose simulated inputs are the whole run's, and a failing chunk retried, then named."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+ray = pytest.importorskip("ray")
+
+from scope_torch import sim  # noqa: E402
+from scope_torch.cli import main  # noqa: E402
+from scope_torch.cpf import CPFConfig  # noqa: E402
+from scope_torch.experiments import cluster, cpfgrasp  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    yield
+    ray.shutdown()
+
+
+KW = dict(trials=4, seed=3, obj="hex_key", config=CPFConfig(n_steps=3))
+
+
+def test_poke_events_of_a_chunk_are_the_whole_runs():
+    # the inputs of chunk [2, 4) are events 2, 3 of the whole batch, bit for bit (event i of a
+    # stream depends only on (seed, i))
+    whole = sim.sample_poke_events(4, seed=3)
+    part = sim.sample_poke_events(2, seed=3, first=2)
+    assert torch.equal(whole.measurement.wrench[2:], part.measurement.wrench)
+    assert torch.equal(whole.truth.contact_point[2:], part.truth.contact_point)
+    with pytest.raises(ValueError, match="first"):
+        sim.sample_poke_events(1, seed=3, first=-1)
+
+
+def test_chunk_bounds_and_pool():
+    assert cluster.chunk_bounds(7, 3) == [(0, 3), (3, 3), (6, 1)]
+    with pytest.raises(ValueError, match="chunk"):
+        cluster.chunk_bounds(4, 0)
+    x = np.random.default_rng(0).normal(size=11)
+    parts = [
+        (len(p), float(p.mean()), float(p.std(ddof=1)) if len(p) > 1 else 0.0)
+        for p in (x[:4], x[4:5], x[5:])
+    ]
+    m, s = cluster.pool(parts)
+    assert m == pytest.approx(x.mean(), abs=1e-12)
+    assert s == pytest.approx(x.std(ddof=1), abs=1e-12)
+
+
+def test_cpfgrasp_on_ray_equals_serial_chunks(local_ray):
+    torch.set_num_threads(1)  # the Ray workers run on one thread (OMP_NUM_THREADS=1)
+    here, f1 = cluster.chunked(cpfgrasp.run, KW, address=None, chunk=2, merge=cpfgrasp.merge)
+    onray, f2 = cluster.chunked(cpfgrasp.run, KW, address="local", chunk=2, merge=cpfgrasp.merge)
+    assert f1 == f2 == []
+    assert onray["chunking"]["chunks"] == [[0, 2], [2, 2]] and onray["trials"] == 4
+    # the same code on the same inputs and one thread in another process: equal up to float
+    # rounding (1e-9 mm, far below the filter's mm-scale errors); decisions exact
+    assert onray["inconsistent_trials"] == here["inconsistent_trials"]
+    for a, b in zip(here["per_trial"], onray["per_trial"], strict=True):
+        for k in ("mean_error_mm", "best_error_mm", "spread_mm", "best_cost"):
+            assert abs(a[k] - b[k]) <= 1e-9 * (1 + abs(a[k])), k
+    # the merge against statistics recomputed here from the per-trial values
+    v = np.array([p["mean_error_mm"] for p in onray["per_trial"]])
+    assert onray["mean_error_mm"] == pytest.approx(v.mean(), rel=1e-12)
+    assert onray["std_error_mm"] == pytest.approx(v.std(ddof=1), rel=1e-12)
+    assert onray["median_error_mm"] == pytest.approx(np.sort(v)[1], rel=1e-12)  # torch: lower
+    bad = [i for i, p in enumerate(onray["per_trial"]) if p["best_cost"] > cpfgrasp.CONSISTENT_COST]
+    assert onray["inconsistent_trials"] == bad
+    # one chunk of the whole run is the unchunked run
+    whole = cpfgrasp.run(**KW)
+    one, _ = cluster.chunked(cpfgrasp.run, KW, address="local", chunk=4, merge=cpfgrasp.merge)
+    for a, b in zip(whole["per_trial"], one["per_trial"], strict=True):
+        assert abs(a["mean_error_mm"] - b["mean_error_mm"]) <= 1e-9 * (1 + a["mean_error_mm"])
+
+
+def test_failing_chunk_is_retried_then_named(local_ray, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "res.json"
+    argv = [
+        "eval",
+        "cpfgrasp",
+        "--trials",
+        "4",
+        "--seed",
+        "3",
+        "--n-cs",
+        "3",
+        "--chunk",
+        "2",
+        "--ray",
+        "--json",
+        str(out),
+    ]
+    # fails on its first attempt only: Ray's retry finishes it
+    monkeypatch.setenv(cluster.FAIL_ENV, "2:1")
+    assert main(argv) == 0
+    res = json.loads(out.read_text())
+    assert res["chunking"]["missing_trials"] == [] and len(res["per_trial"]) == 4
+    # fails on every attempt: named after RETRIES + 1 attempts, the other chunk kept, exit 1
+    monkeypatch.setenv(cluster.FAIL_ENV, "2")
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "trials 2-3, seed 3" in err and "FAILED" in err
+    res = json.loads(out.read_text())
+    ch = res["chunking"]
+    assert ch["missing_trials"] == [2, 3] and ch["chunks"] == [[0, 2]]
+    assert f"(attempt {cluster.RETRIES + 1})" in ch["failed"][0]["error"]
+    assert res["trials"] == 2 and len(res["per_trial"]) == 2
+
+
+def test_bad_input_in_a_chunk_stops_the_run(local_ray):
+    # a refused input is not retried: the run stops with its error, as without chunks
+    with pytest.raises(ValueError, match="seed"):
+        cluster.chunked(cpfgrasp.run, {**KW, "seed": -1}, address="local", chunk=2)
+
+
+def test_merge_generic_pools_means_and_standard_errors():
+    # touches-shaped results of three chunks vs the statistics of the pooled per-trial values
+    rng = np.random.default_rng(1)
+    vals = [rng.normal(3, 1, size=n) for n in (3, 1, 4)]
+    flags = [rng.random(size=len(v)) < 0.5 for v in vals]
+
+    def res(v, f):
+        sem = float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else 0.0
+        row = {"k": 1, "e_agg": float(v.mean()), "e_agg_sem": sem, "right_mode": float(f.mean())}
+        return {
+            "trials": len(v),
+            "seed": 0,
+            "options": {"policies": ["random"]},
+            "policies": {"random": {"per_touch": [row], "e_agg_trials": [[float(x)] for x in v]}},
+        }
+
+    out = cluster.merge_generic([(len(v), res(v, f)) for v, f in zip(vals, flags, strict=True)])
+    x, f = np.concatenate(vals), np.concatenate(flags)
+    row = out["policies"]["random"]["per_touch"][0]
+    assert out["trials"] == 8 and row["k"] == 1
+    assert row["e_agg"] == pytest.approx(x.mean(), rel=1e-12)
+    assert row["e_agg_sem"] == pytest.approx(x.std(ddof=1) / math.sqrt(8), rel=1e-12)
+    assert row["right_mode"] == pytest.approx(f.mean(), rel=1e-12)
+    assert [t[0] for t in out["policies"]["random"]["e_agg_trials"]] == list(x)
+
+
+def test_missing_ray_is_one_line(monkeypatch, capsys):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    assert main(["eval", "cpfgrasp", "--trials", "1", "--ray"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"scope-torch eval cpfgrasp: error: {cluster.RAY_HINT}"
