@@ -149,7 +149,14 @@ EE_T_K1 = _T(np.eye(3), [0, 0, 0.05])  # stiffness frame 5 cm beyond E
 T_EE_S2 = _T(_rot_z(90), [0, 0, -0.025])  # sensor frame 25 mm behind E, turned 90 deg
 
 
-def _authors_bag(path, state_type="franka_msgs/msg/FrankaState"):
+TIP = 0.05  # a Desk EE at a tool tip 5 cm further out along the flange's z than the default
+
+
+def _authors_bag(path, state_type="franka_msgs/msg/FrankaState", tip=0.0, F_T_EE_rec=None):
+    """The authors' layout, hand-set signals. ``tip``: the same event recorded with Desk's EE
+    ``tip`` m further out along z on both arms (O_T_EE, F_T_EE and EE_T_K as libfranka then
+    reports them; the stiffness frame K stays where it is in space, so K_F_ext_hat_K is the
+    same). ``F_T_EE_rec``: write this 4x4 as F_T_EE instead (O_T_EE unchanged)."""
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -207,6 +214,14 @@ def _authors_bag(path, state_type="franka_msgs/msg/FrankaState"):
                 O_T_EE = O_T_EE1 if arm == 1 else O_T_EE2
                 EE_T_K = EE_T_K1 if arm == 1 else np.eye(4)
                 O_T_K = O_T_EE @ EE_T_K
+                F_T_EE_w, O_T_EE_w, EE_T_K_w = F_T_EE, O_T_EE, EE_T_K
+                if tip:
+                    F_T_EE_w = F_T_EE.copy()
+                    F_T_EE_w[2, 3] += tip
+                    O_T_EE_w = O_T_EE @ np.linalg.inv(F_T_EE) @ F_T_EE_w  # the same flange pose
+                    EE_T_K_w = np.linalg.inv(O_T_EE_w) @ O_T_K  # the same K
+                if F_T_EE_rec is not None:
+                    F_T_EE_w = F_T_EE_rec
                 f_o = O_T_K[:3, :3] @ k_f[:3]  # base axes, moment about the base origin
                 m_o = O_T_K[:3, :3] @ k_f[3:] + np.cross(O_T_K[:3, 3], f_o)
                 msg = ts.types[state_type](
@@ -215,9 +230,9 @@ def _authors_bag(path, state_type="franka_msgs/msg/FrankaState"):
                     K_F_ext_hat_K=k_f,
                     O_F_ext_hat_K=np.concatenate([f_o, m_o]),
                     tau_ext_hat_filtered=np.zeros(7),
-                    O_T_EE=O_T_EE.T.reshape(16).copy(),  # column-major, as libfranka
-                    F_T_EE=F_T_EE.T.reshape(16).copy(),
-                    EE_T_K=EE_T_K.T.reshape(16).copy(),
+                    O_T_EE=O_T_EE_w.T.reshape(16).copy(),  # column-major, as libfranka
+                    F_T_EE=F_T_EE_w.T.reshape(16).copy(),
+                    EE_T_K=EE_T_K_w.T.reshape(16).copy(),
                 )
                 w.write(conns[arm], ns, ts.serialize_ros1(msg, state_type))
             if k % 10 == 0:  # gripper at 100 Hz: finger joints 12 mm each
@@ -322,6 +337,116 @@ def test_authors_layout_o_wrench_and_start_sample(authors_bag, objs):
     assert float(ev_m.tool.wrench_cov[0, 0]) == pytest.approx(
         DELTA**2 * 600 / 599 / 200 + 1e-8, rel=1e-9
     )
+
+
+# ------------------------------------------------------------------------------ where E sits
+@pytest.fixture(scope="module")
+def tip_bag(tmp_path_factory):
+    p = tmp_path_factory.mktemp("tip") / "trial_tip.bag"
+    _authors_bag(p, tip=TIP)
+    return p
+
+
+def _tip_cfg(**arm1):
+    cfg = _cfg()
+    cfg["arm_1"].update(arm1)
+    return cfg
+
+
+# the default-EE bag's E poses, by hand: T_world_base @ O_T_EE
+EXP_TOOL = _T(_rot_z(90), [-0.55 + 0.4, 0.1, 0.3])
+EXP_POKER = _T(_rot_z(180), [0.55 - 0.5, 0.0, 0.4])
+# and wrenches in E: tool 1 N along x through K = E + 5 cm z; poker as in the test above
+EXP_W_TOOL = [1.0, 0, 0, 0, 0.05, 0]
+EXP_W_POKER = [0, 2.0, 0, 0.05, 0, 0]
+
+
+def _check(ev, T_tool, T_poker, w_tool, w_poker):
+    f64 = torch.float64
+    torch.testing.assert_close(ev.tool.T_world_ee, torch.tensor(T_tool), atol=1e-12, rtol=0)
+    torch.testing.assert_close(ev.poker.T_world_ee, torch.tensor(T_poker), atol=1e-12, rtol=0)
+    torch.testing.assert_close(ev.tool.wrench, torch.tensor(w_tool, dtype=f64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(
+        ev.poker.wrench, torch.tensor(w_poker, dtype=f64), atol=1e-12, rtol=0
+    )
+
+
+def test_desk_ee_at_a_tool_tip(authors_bag, tip_bag, objs):
+    """The same event recorded with Desk's EE at a tool tip 5 cm further out (F_T_EE z 0.1534)
+    reads back the default-EE bag's E poses and E wrenches: on arm_2 by default (the authors'
+    correct_O_T_EE), on arm_1 with F_z_E: 0.1034 or the full F_T_E. The values are the hand-set
+    ones of the default-EE bag (rounding of a few 4x4 products: 1e-12)."""
+    ref = read_scope_bag(authors_bag, _cfg(), objects=objs)
+    _check(ref, EXP_TOOL, EXP_POKER, EXP_W_TOOL, EXP_W_POKER)
+    for cfg in (_tip_cfg(F_z_E=0.1034), _tip_cfg(F_T_E=F_T_EE.tolist())):
+        ev = read_scope_bag(tip_bag, cfg, objects=objs)
+        _check(ev, EXP_TOOL, EXP_POKER, EXP_W_TOOL, EXP_W_POKER)
+        # the tool's +-DELTA noise reaches E's my through the same 5 cm lever: the same Sigma_m
+        torch.testing.assert_close(ev.tool.wrench_cov, ref.tool.wrench_cov, rtol=1e-9, atol=0)
+        assert ev.info["arms"]["poker"]["ee"]["shift_m"] == pytest.approx(TIP, abs=1e-12)
+        assert ev.info["arms"]["poker"]["ee"]["F_z_EE_recorded"] == pytest.approx([0.1534] * 2)
+    # O_F_ext_hat_K (moment about the base origin) goes through the same new E
+    ev_o = read_scope_bag(tip_bag, _tip_cfg(F_z_E=0.1034), objects=objs, franka_wrench="O")
+    _check(ev_o, EXP_TOOL, EXP_POKER, EXP_W_TOOL, EXP_W_POKER)
+    # read as recorded (F_z_E: null), E is the tool tip, 5 cm further along E's z (= the base
+    # z for these poses), and the holding arm's force passes through K = E: no moment
+    # (arm_1's default; T_ee_sensor is S in whatever E the config sets, so the poker's numbers
+    # stay)
+    raw = read_scope_bag(tip_bag, _cfg(F_z_E=None), objects=objs)
+    tip_tool = _T(_rot_z(90), [-0.15, 0.1, 0.3 + TIP])
+    tip_poker = _T(_rot_z(180), [0.05, 0.0, 0.4 + TIP])
+    _check(raw, tip_tool, tip_poker, [1.0, 0, 0, 0, 0, 0], EXP_W_POKER)
+    assert raw.info["arms"]["poker"]["ee"] == {"E": "recorded"}
+
+
+def test_default_ee_changes_nothing(authors_bag, objs):
+    """Where Desk kept the default EE (F_T_EE z 0.1034), the authors' re-basing is the identity:
+    the same E as reading O_T_EE as recorded, to rounding."""
+    ev = read_scope_bag(authors_bag, _cfg(), objects=objs)
+    as_rec = read_scope_bag(authors_bag, _cfg(F_z_E=None), objects=objs)
+    _same_event(as_rec, ev, tol=1e-12)
+    assert ev.info["arms"]["poker"]["ee"]["E"] == "F_z_E"
+    assert ev.info["arms"]["poker"]["ee"]["shift_m"] < 1e-12
+    assert ev.info["arms"]["tool"]["ee"] == {"E": "recorded"}
+
+
+def test_recorded_F_T_EE_not_rigid(tmp_path, objs):
+    p = tmp_path / "no_f_t_ee.bag"
+    _authors_bag(p, F_T_EE_rec=np.zeros((4, 4)))  # a recording that left F_T_EE unset
+    with pytest.raises(BagFormatError, match=r"F_T_EE of state message 0 .*arm_2.F_z_E: null"):
+        read_scope_bag(p, _cfg(), objects=objs)
+    ev = read_scope_bag(p, _cfg(F_z_E=None), objects=objs)  # the recorded EE needs no F_T_EE
+    _check(ev, EXP_TOOL, EXP_POKER, EXP_W_TOOL, EXP_W_POKER)
+
+
+_REFLECT = np.diag([-1.0, 1, 1, 1])
+_SCALED = np.diag([2.0, 2, 2, 1])
+_ROW = np.eye(4)
+_ROW[3, 2] = 1.0
+_NAN = np.eye(4)
+_NAN[0, 3] = np.nan
+
+
+@pytest.mark.parametrize(
+    "arm, keys, match",
+    [
+        ("arm_1", {"F_T_E": [[1, 0], [0, 1]]}, r"arm_1.F_T_E must be a 4x4.*shape \(2, 2\)"),
+        ("arm_1", {"F_T_E": [["a"] * 4] * 4}, r"arm_1.F_T_E must be a 4x4 matrix of numbers"),
+        ("arm_2", {"F_T_E": _NAN.tolist()}, r"arm_2.F_T_E has non-finite"),
+        ("arm_2", {"F_T_E": _REFLECT.tolist()}, r"arm_2.F_T_E: .*reflection"),
+        ("arm_1", {"F_T_E": _SCALED.tolist()}, r"arm_1.F_T_E: .*not a rotation"),
+        ("arm_1", {"F_T_E": _ROW.tolist()}, r"arm_1.F_T_E: the bottom row"),
+        ("arm_2", {"F_z_E": "0.1034"}, r"arm_2.F_z_E must be a finite number"),
+        ("arm_2", {"F_z_E": float("nan")}, r"arm_2.F_z_E must be a finite number"),
+        ("arm_1", {"F_z_E": True}, r"arm_1.F_z_E must be a finite number"),
+        ("arm_2", {"F_z_E": 0.1, "F_T_E": np.eye(4).tolist()}, r"arm_2 has both F_T_E and F_z_E"),
+    ],
+)
+def test_bad_ee_keys(authors_bag, objs, arm, keys, match):
+    cfg = _cfg()
+    cfg[arm].update(keys)
+    with pytest.raises(BagFormatError, match=match):
+        read_scope_bag(authors_bag, cfg, objects=objs)
 
 
 def test_col_major_round_trip():

@@ -1,6 +1,12 @@
 """``scope-torch estimate``: SCOPE on a recording (a bag + the authors' scope.yaml) or on one of
 our ``.npz`` event files; prints the estimate and optionally saves JSON and figures. No ground
-truth is needed (and none is read by the estimator)."""
+truth is needed (and none is read by the estimator).
+
+The JSON (``--json``): ``estimate`` (``{"poker", "tool"}``: 4x4 T_ee_obj) and ``estimate_xzt``
+(``[x, z, theta]`` in each hand's x-z plane) of the final estimate, the last touch's;
+``contact_point`` (world, the last touch's); ``seed`` (touch i runs with seed + i);
+``options`` (the command's other options); ``scope_config``; ``touches``, one entry per touch
+(SCOPE's summary of that touch, its index and the event's info); ``source``."""
 
 from __future__ import annotations
 
@@ -70,6 +76,8 @@ def main(args: argparse.Namespace) -> int:
     if args.events and args.config:
         raise ValueError("--config is for --bag; an event file carries everything itself")
     events = _events(args)
+    if not events:
+        raise ValueError(f"{args.bag or args.events}: no touches to estimate from")
     kw = {k: getattr(args, k) for k in ("n_os", "n_cs") if getattr(args, k) is not None}
     scope = Scope(ScopeConfig(**kw))
     src = args.bag or args.events
@@ -100,7 +108,19 @@ def main(args: argparse.Namespace) -> int:
             p = viz.plot_posterior(result, ev, folder / f"posterior_{i}.png")
             print(f"    figure: {p}")
     if args.json:
+        last = out[-1]
+        doc = {
+            "source": src,
+            # the final estimate: the last touch's (each touch starts from the previous posterior)
+            "estimate": last["estimate"],
+            "estimate_xzt": last["estimate_xzt"],
+            "contact_point": last["contact_point"],
+            "seed": args.seed,  # touch i ran with seed + i
+            "options": {k: v for k, v in vars(args).items() if k not in ("func", "cmd", "seed")},
+            "scope_config": last["config"],
+            "touches": out,
+        }
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"source": src, "touches": out}, default=str))
+        Path(args.json).write_text(json.dumps(doc, default=str))
         print(f"  estimate: {args.json}")
     return 0

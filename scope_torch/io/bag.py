@@ -16,23 +16,32 @@ The layout (the authors' ``config/scope.yaml``, github MMintLab/scope; extension
   of windows, one per touch.
 * Windows are ``[start, stop)`` indices into that arm's state messages sorted by header stamp
   (the authors index each arm's own 1 kHz state arrays).
-* *``F_T_E``: 4x4 (row-major nested list): our E in the flange frame, if it is not the
-  recorded EE (``O_T_EE``). The authors' poking arm used F_T_EE with its z translation replaced
-  by 0.1034 m (``correct_O_T_EE``); write that here to reproduce their E.
-* *``T_ee_sensor``: 4x4, the F/T sensor's measurement frame in E (default identity: the
-  authors use the NetFT wrench as if measured in E, about E's origin); *``netft_sign`` (default
-  +1: the reading is the load on the sensor's tool side, i.e. on the poker, as the authors use
-  it).
+* where E sits on the flange (which frame ``T_world_ee`` and the wrench are in): the recorded
+  EE (``O_T_EE``, Desk's EE) is moved to another frame on the flange with
+  ``O_T_E = O_T_EE @ inv(F_T_EE) @ F_T_E``. *``F_z_E`` (m): ``F_T_E`` = the recorded
+  ``F_T_EE`` with its z translation set to this (rotation, x, y kept), the authors'
+  ``correct_O_T_EE``; ``null``: E is the recorded EE. *``F_T_E``: 4x4 (row-major nested list),
+  E in the flange frame outright (not with ``F_z_E``). Defaults, as the authors' reader: arm_2
+  (the Net F/T arm) ``F_z_E: 0.1034`` (the Franka Hand's default EE, at the poker's disk
+  centre), arm_1 ``F_z_E: null``. Where Desk kept the default EE, 0.1034 m, this changes
+  nothing.
+* *``T_ee_sensor``: 4x4, the F/T sensor's measurement frame in E (the E above; default
+  identity: the authors use the NetFT wrench as if measured in E, about E's origin);
+  *``netft_sign`` (default +1: the reading is the load on the sensor's tool side, i.e. on the
+  poker, as the authors use it).
 * *``object: {name: ...}`` or ``{mesh: ...}``: our object for the arm (the authors'
   ``sdf_path`` .pkl files are not ours); the ``objects`` argument takes precedence.
 
 Signals and frames (see :mod:`scope_torch.io.franka` for libfranka's conventions and sources):
 
-* pose: ``T_world_E = T_world_O @ O_T_EE [@ inv(F_T_EE) @ F_T_E]``, ``O_T_EE`` column-major.
+* pose: ``T_world_E = T_world_O @ O_T_EE [@ inv(F_T_EE) @ F_T_E]`` (``O_T_EE``, ``F_T_EE``
+  column-major in the bag; ``F_T_E`` row-major in the config).
 * Franka wrench: ``-K_F_ext_hat_K`` (libfranka: robot-on-environment positive) carried from K to
-  E with ``EE_T_K`` (moment shifted by ``p x f``): the load the environment applies to the held
-  object, in E, about E's origin. ``franka_wrench="O"`` uses ``-O_F_ext_hat_K`` instead, with
-  its moment read as taken about the base origin (see ``moment_reference_check``).
+  E with ``E_T_K = inv(O_T_E) @ O_T_EE @ EE_T_K`` (moment shifted by ``p x f``; K is given
+  relative to the recorded EE, so it stays put when E moves): the load the environment applies
+  to the held object, in E, about E's origin. ``franka_wrench="O"`` uses ``-O_F_ext_hat_K``
+  instead, with its moment read as taken about the base origin (see
+  ``moment_reference_check``).
 * NetFT wrench: ``netft_sign * w_S`` carried from the sensor frame S to E with ``T_ee_sensor``;
   its samples are aligned to the arm's state stamps by nearest header stamp (as the authors;
   with the NetFT at 1 kHz or faster the mismatch is below one sample), and so is the gripper.
@@ -76,6 +85,14 @@ TYPES = {
     "tf_topic": "tf2_msgs/msg/TFMessage",
 }
 INSTALL_HINT = 'reading and writing bags needs the rosbags package: pip install -e ".[ros]"'
+
+# where E sits on the flange when the config does not say (F_z_E; None: the recorded EE): the
+# authors' reader re-bases the Net F/T arm's EE to the Franka Hand's default (correct_O_T_EE)
+# and takes the holding arm's as recorded
+DEFAULT_F_Z_E: dict[str, float | None] = {"arm_1": None, "arm_2": fr.HAND_EE_Z}
+# how far from a rigid transform a config or recorded 4x4 may be (R^T R - I, det R - 1, bottom
+# row): float64 products are ~1e-15 off; 1e-6 admits a rotation written with 7 decimals
+RIGID_TOL = 1e-6
 
 # the authors' topic layout (config/scope.yaml), without their windows and object files
 DEFAULT_LAYOUT: dict[str, Any] = {
@@ -155,6 +172,7 @@ def load_config(config: Any) -> dict[str, Any]:
         for name in ("F_T_E", "T_ee_sensor"):
             if name in arm:
                 _matrix(arm[name], f"{key}.{name}")
+        _ee_spec(key, arm)
         if arm.get("netft_sign", 1) not in (1, -1):
             raise BagFormatError(f"config: {key}.netft_sign must be +1 or -1")
     return cfg
@@ -195,13 +213,55 @@ def _windows(cfg: dict, key: str) -> tuple[list[tuple[int, int]], list[tuple[int
 
 
 def _matrix(v: Any, what: str) -> np.ndarray:
-    T = np.asarray(v, dtype=np.float64)
-    if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise BagFormatError(f"config: {what} must be a 4x4 homogeneous matrix (row-major)")
+    """A config's 4x4 rigid transform (row-major nested list), checked."""
+    try:
+        T = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise BagFormatError(
+            f"config: {what} must be a 4x4 matrix of numbers (row-major nested list), got {v!r}"
+        ) from None
+    if T.shape != (4, 4):
+        raise BagFormatError(
+            f"config: {what} must be a 4x4 homogeneous matrix (row-major), got shape {T.shape}"
+        )
+    if not np.isfinite(T).all():
+        raise BagFormatError(f"config: {what} has non-finite entries: {T.tolist()}")
+    if np.abs(T[3] - [0, 0, 0, 1]).max() > RIGID_TOL:
+        raise BagFormatError(f"config: {what}: the bottom row must be [0, 0, 0, 1], got {T[3]}")
     R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise BagFormatError(f"config: {what} has no rotation matrix in its top-left 3x3")
+    if np.linalg.det(R) < 0:
+        raise BagFormatError(
+            f"config: {what}: the top-left 3x3 is a reflection (det {np.linalg.det(R):.3g}), "
+            "not a rotation"
+        )
+    if fr.rigid_error(T) > RIGID_TOL:
+        raise BagFormatError(
+            f"config: {what}: the top-left 3x3 is not a rotation matrix (|R^T R - I| or "
+            f"|det R - 1| is {float(fr.rigid_error(T)):.2g} > {RIGID_TOL:g}; write its entries "
+            "to 7 decimals or more)"
+        )
     return T
+
+
+def _ee_spec(key: str, arm: dict) -> tuple[str, Any]:
+    """Where the config puts E on ``key``'s flange: ``("recorded", None)``, ``("F_z_E", z)`` or
+    ``("F_T_E", 4x4)``; the arm's default (``DEFAULT_F_Z_E``) where it says nothing."""
+    if "F_T_E" in arm and "F_z_E" in arm:
+        raise BagFormatError(
+            f"config: {key} has both F_T_E and F_z_E; give one (F_T_E: E in the flange frame; "
+            "F_z_E: the recorded F_T_EE with its z translation set to this)"
+        )
+    if "F_T_E" in arm:
+        return "F_T_E", _matrix(arm["F_T_E"], f"{key}.F_T_E")
+    z = arm.get("F_z_E", DEFAULT_F_Z_E[key])
+    if z is None:
+        return "recorded", None
+    if isinstance(z, bool) or not isinstance(z, (int, float)) or not math.isfinite(z):
+        raise BagFormatError(
+            f"config: {key}.F_z_E must be a finite number (m, E's z on the flange) or null (the "
+            f"recorded EE), got {z!r}"
+        )
+    return "F_z_E", float(z)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -343,13 +403,35 @@ def _arm_signals(key: str, acfg: dict, data: dict, path: Path, franka_wrench: st
             raise BagFormatError(f"{path}: topic {st_topic!r} has no field {name!r}") from e
 
     O_T_EE = fr.col_major(field("O_T_EE"))
-    F_T_EE = fr.col_major(field("F_T_EE"))
     EE_T_K = fr.col_major(field("EE_T_K"))
-    if "F_T_E" in acfg:
-        F_T_E = _matrix(acfg["F_T_E"], f"{key}.F_T_E")
-        O_T_E = O_T_EE @ fr.invert(F_T_EE) @ F_T_E
-    else:
+    mode, spec = _ee_spec(key, acfg)
+    ee: dict[str, Any] = {"E": mode}
+    if mode == "recorded":
         O_T_E = O_T_EE
+    else:
+        if not hasattr(msgs[0], "F_T_EE"):
+            raise BagFormatError(
+                f"{path}: topic {st_topic!r} has no field 'F_T_EE', so the flange pose that "
+                f"{key}'s E needs ({mode}) is unknown; set {key}.F_z_E: null to take the "
+                "recorded EE (O_T_EE) as E"
+            )
+        F_T_EE = fr.col_major(field("F_T_EE"))
+        err = fr.rigid_error(F_T_EE)
+        if not (err <= RIGID_TOL).all():
+            i = int(np.argmax(~(err <= RIGID_TOL)))
+            raise BagFormatError(
+                f"{path}: topic {st_topic!r}: F_T_EE of state message {i} is not a rigid "
+                f"transform (error {float(err[i]):.2g}), so the flange pose O_T_EE @ "
+                f"inv(F_T_EE) that {key}'s E needs ({mode}) is unknown; set {key}.F_z_E: null "
+                "to take the recorded EE (O_T_EE) as E"
+            )
+        F_T_E = fr.ee_at_z(F_T_EE, spec) if mode == "F_z_E" else spec
+        O_T_E = fr.rebase_ee(O_T_EE, F_T_EE, F_T_E)
+        ee.update(
+            F_z_E=float(spec) if mode == "F_z_E" else None,
+            F_z_EE_recorded=[float(F_T_EE[:, 2, 3].min()), float(F_T_EE[:, 2, 3].max())],
+            shift_m=float(np.linalg.norm(O_T_E[:, :3, 3] - O_T_EE[:, :3, 3], axis=-1).max()),
+        )
     base = acfg.get("base_id", f"{acfg['arm_id']}_link0")
     T_w_o, root = _tf_chain(data[acfg["tf_topic"]], base, acfg["tf_topic"])
     out: dict[str, Any] = {
@@ -358,6 +440,7 @@ def _arm_signals(key: str, acfg: dict, data: dict, path: Path, franka_wrench: st
         "q": field("q"),
         "tau": field("tau_ext_hat_filtered"),
         "world_frame": root,
+        "ee": ee,
     }
     if "netft_topic" in acfg:
         ft_stamps, ft_msgs = _sorted(data[acfg["netft_topic"]])
@@ -417,6 +500,8 @@ def read_scope_bag(
     Args:
         path: the bag.
         config: the authors' scope.yaml (a path or a dict); layout in the module docstring.
+            Each arm's E (``T_world_ee`` and the wrench are in it): ``F_z_E`` / ``F_T_E``,
+            by default the authors' (arm_2 at 0.1034 m on the flange, arm_1 as recorded).
         objects: ``{"tool": ..., "poker": ...}`` (also ``arm_1``/``arm_2``): our object names,
             mesh paths or ObjectModels; default: each arm's config ``object.name``/``.mesh``.
         reduce: "mean" (the contact window's mean) or "start" (its first sample, the authors').
@@ -431,7 +516,9 @@ def read_scope_bag(
     Raises:
         FileNotFoundError: no bag / config. BagFormatError (a ValueError): a topic the config
         names is missing or has another / an undecodable type, a window lies outside the
-        recording or has no contact force, the config lacks a key. ImportError: no rosbags.
+        recording or has no contact force, the config lacks a key or has a malformed one
+        (``F_T_E``, ``T_ee_sensor``: 4x4 rigid; ``F_z_E``: a finite number or null), a recorded
+        ``F_T_EE`` needed to move E is not rigid. ImportError: no rosbags.
     """
     from ..calibration import sigma_floor
 
@@ -489,9 +576,9 @@ def read_scope_bag(
             arms[arm], stats[arm] = _measure(s, key, i, cal, con, reduce, sigma, floor, min_force)
             arms[arm] = ArmMeasurement(object=objs[arm], **arms[arm]).to(dtype)
             stats[arm]["t_contact_s"] = (float(s["stamps"][con[0]]) - t0) * 1e-9
-            for name in ("world_frame", "align_s"):
+            for name in ("world_frame", "align_s", "ee"):
                 if name in s:
-                    stats[arm][name] = s[name]
+                    stats[arm][name] = copy.deepcopy(s[name])
         info = {
             "source": "bag",
             "path": str(path),
@@ -655,7 +742,8 @@ def write_scope_bag(
     Returns:
         The config to read the bag back with (the windows of the events' steady and contact
         series as ``calibration`` and ``contact``; a list of windows for a list of events;
-        ``T_ee_sensor`` and ``object.name`` extensions).
+        ``T_ee_sensor`` and ``object.name`` extensions; arm_2's ``F_T_E`` = the ``F_T_EE``
+        written, so that E is the event's E and not the reader's default 0.1034 m).
     """
     events = event_or_sequence if isinstance(event_or_sequence, list) else [event_or_sequence]
     if not events:
@@ -759,6 +847,13 @@ def write_scope_bag(
         offset += n
         t_off = int(stamps[-1]) + dt
     for key, arm in ARMS.items():
+        # the bag's F_T_EE is our rig's flange -> E, so E is the recorded EE on both arms; say
+        # so where the reader's default would move it (arm_2: the authors' 0.1034 m, our poker's
+        # E is the centre of its mounting disk)
+        cfg[key].pop("F_z_E", None)
+        cfg[key].pop("F_T_E", None)
+        if DEFAULT_F_Z_E[key] is not None:
+            cfg[key]["F_T_E"] = frames[key][1].tolist()
         cfg[key]["calibration"] = cals[key] if len(events) > 1 else cals[key][0]
         name = getattr(getattr(events[0], arm).object, "name", None)
         if name:

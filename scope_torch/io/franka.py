@@ -11,6 +11,10 @@ Frames (libfranka's names):
 * ``F``: the flange (``panda_link8``). ``NE``: the nominal end effector set in Desk;
   ``EE``: the end effector (``F_T_EE = F_T_NE @ NE_T_EE``; with the Franka Hand and no
   ``setEE``: 0.1034 m along the flange's z, rotated -45 deg about z, fingers closing along y).
+  ``O_T_EE`` is the pose of *that* EE: an EE moved in Desk (a tool tip) moves ``O_T_EE`` with
+  it. Another frame E on the flange is at ``O_T_EE @ inv(F_T_EE) @ F_T_E`` (:func:`rebase_ee`);
+  the SCOPE authors' ``correct_O_T_EE`` does this on the poking arm with ``F_T_E`` = ``F_T_EE``
+  with its z set to 0.1034 m (:func:`ee_at_z`, :data:`HAND_EE_Z`).
 * ``K``: the stiffness frame, ``EE_T_K`` (identity unless ``setK`` was called).
 * Every pose in ``FrankaState`` (``O_T_EE``, ``F_T_EE``, ``EE_T_K``, ...) is a 4x4 matrix stored
   **column-major** in 16 doubles: ``T = np.reshape(a, (4, 4)).T`` (:func:`col_major`).
@@ -44,14 +48,23 @@ __all__ = [
     "FRANKA_ERRORS_MSG",
     "TF_MESSAGE_MSG",
     "MSG_DEFINITIONS",
+    "HAND_EE_Z",
     "col_major",
     "to_col_major",
     "invert",
+    "rigid_error",
+    "ee_at_z",
+    "rebase_ee",
     "transform_wrench",
     "franka_wrench_in_ee",
     "o_wrench_in_ee",
     "moment_reference_check",
 ]
+
+#: The Franka Hand's default end effector: 0.1034 m along the flange's z (what Desk sets for the
+#: hand; franka_description's ``panda_hand_tcp``). The SCOPE authors' ``correct_O_T_EE`` puts the
+#: poking arm's E there whatever EE Desk had (their Desk EE was at a tool tip, 0.1557244 m).
+HAND_EE_Z = 0.1034
 
 # franka_msgs/FrankaState as franka_ros defines it (an interface specification; a bag written
 # by ROS carries its own copy, which the reader uses).
@@ -175,6 +188,35 @@ def invert(T: np.ndarray) -> np.ndarray:
     out[..., :3, 3] = -(Rt @ p[..., None])[..., 0]
     out[..., 3, 3] = 1.0
     return out
+
+
+def rigid_error(T: np.ndarray) -> np.ndarray:
+    """How far ``(..., 4, 4)`` is from a proper rigid transform: the largest of
+    ``|R^T R - I|``, ``|det R - 1|`` and the bottom row's distance from ``[0, 0, 0, 1]``, per
+    matrix (``inf`` where an entry is not finite)."""
+    T = np.asarray(T, dtype=np.float64)
+    R = T[..., :3, :3]
+    eye = np.eye(3)
+    err = np.maximum(
+        np.abs(R.swapaxes(-1, -2) @ R - eye).max((-1, -2)),
+        np.abs(np.linalg.det(R) - 1.0),
+    )
+    err = np.maximum(err, np.abs(T[..., 3, :] - [0.0, 0.0, 0.0, 1.0]).max(-1))
+    return np.where(np.isfinite(T).all((-1, -2)), err, np.inf)
+
+
+def ee_at_z(F_T_EE: np.ndarray, z: float) -> np.ndarray:
+    """``F_T_EE`` with its z translation replaced by ``z`` (rotation, x, y kept): the E of the
+    SCOPE authors' ``correct_O_T_EE`` for ``z = HAND_EE_Z``."""
+    out = np.array(F_T_EE, dtype=np.float64, copy=True)
+    out[..., 2, 3] = z
+    return out
+
+
+def rebase_ee(O_T_EE: np.ndarray, F_T_EE: np.ndarray, F_T_E: np.ndarray) -> np.ndarray:
+    """The pose in O of another frame E on the flange: ``O_T_F @ F_T_E`` with the flange pose
+    ``O_T_F = O_T_EE @ inv(F_T_EE)`` (all ``(..., 4, 4)``, broadcast)."""
+    return np.asarray(O_T_EE, dtype=np.float64) @ invert(np.asarray(F_T_EE, np.float64)) @ F_T_E
 
 
 def transform_wrench(T_a_b: np.ndarray, w_b: np.ndarray) -> np.ndarray:
