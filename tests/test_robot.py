@@ -499,6 +499,73 @@ def test_ik_batch_shape_seed_and_reproducibility(panda: Robot) -> None:
     assert ((qf >= panda.lower) & (qf <= panda.upper)).all()
 
 
+def _fast_or_skip():
+    from scope_torch import fast
+
+    if not fast.available():
+        pytest.skip(f"scope_torch.fast kernels unavailable ({fast.build_info()['error']})")
+    return fast
+
+
+@pytest.mark.parametrize("robot_name", ["panda", "panda_poker"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fused_fk_and_jacobian_match_pytorch_kinematics(robot_name: str, dtype) -> None:
+    """The IK kernel's chain (offsets and axes read from the pytorch-kinematics chain) gives
+    its pose and geometric Jacobian at random joints, to rounding (the same products in
+    another order: ~1e-15 in float64, ~1e-6 in float32 for entries of size ~1)."""
+    fast = _fast_or_skip()
+    from scope_torch.robot import ik
+
+    robot = load_robot(robot_name).to(dtype)
+    q = robot.sample_configurations(200, generator=_gen(21)).to(dtype)
+    T, J = fast.call("serial_fk_jac", q, *ik._chain_arrays(robot, dtype))
+    T0, J0 = robot._fk_jac_flat(q)
+    tol = 1e-12 if dtype == torch.float64 else 2e-5
+    torch.testing.assert_close(T, T0, atol=tol, rtol=0)
+    torch.testing.assert_close(J, J0, atol=tol, rtol=0)
+
+
+@pytest.mark.parametrize("robot_name", ["panda", "panda_poker"])
+def test_fused_ik_iterations_match_the_eager_loop(robot_name: str, monkeypatch) -> None:
+    """The kernel runs the eager loop's iterations (same step, damping, step cap, clamping and
+    stop rule): from the same starts, the same rows converge, to the same joints within 1e-9
+    (each step is the same map up to ~1e-16 rounding, and the converged rows contract onto
+    the solution), and rows that do not converge end at the same joints too; the kernel
+    really ran (a spy on fast.call) and did not on the eager side."""
+    fast = _fast_or_skip()
+    from scope_torch.robot import ik
+
+    robot = load_robot(robot_name)
+    g = _gen(22)
+    q_t = robot.sample_configurations(300, generator=g)
+    T = robot.forward_kinematics(q_t)
+    T[250:, 0, 3] += 2.0  # 50 targets 2 m further out, out of reach: they stop at max_iter
+    q0 = (q_t + 0.4 * torch.randn(300, 7, generator=g, dtype=DT)).clamp(robot.lower, robot.upper)
+    calls = []
+    real = fast.call
+    monkeypatch.setattr(fast, "call", lambda name, *a: calls.append(name) or real(name, *a))
+    with fast.use_fast(True):
+        q_k, ok_k = robot.inverse_kinematics(T, q0=q0, n_restarts=0, max_iter=60)
+    assert calls == ["dls_ik"]
+    with fast.use_fast(False):
+        q_e, ok_e = robot.inverse_kinematics(T, q0=q0, n_restarts=0, max_iter=60)
+    assert calls == ["dls_ik"]
+    assert torch.equal(ok_k, ok_e) and 150 < int(ok_k.sum()) < 250
+    assert not bool(ok_k[250:].any())
+    torch.testing.assert_close(q_k, q_e, atol=1e-9, rtol=0)
+    assert ((q_k >= robot.lower) & (q_k <= robot.upper)).all()
+    err = pose_error(T, robot.forward_kinematics(q_k)).abs().amax(-1)
+    assert float(err[ok_k].max()) < 1e-8
+    # with random restarts (the same generator stream on both sides)
+    with fast.use_fast(True):
+        a = robot.inverse_kinematics(T[:40], generator=_gen(5), n_restarts=4, max_iter=40)
+    with fast.use_fast(False):
+        b = robot.inverse_kinematics(T[:40], generator=_gen(5), n_restarts=4, max_iter=40)
+    assert torch.equal(a[1], b[1])
+    torch.testing.assert_close(a[0], b[0], atol=1e-9, rtol=0)
+    assert ik._chain_arrays(robot, DT) is ik._chain_arrays(robot, DT)  # cached per chain
+
+
 # ------------------------------------------------------------------------------------------
 # rig
 # ------------------------------------------------------------------------------------------

@@ -43,6 +43,43 @@ def _gap(obj_a, T_w_a, obj_b, T_w_b):
     return min(float(obj_a.sdf(pb)[0].min()), float(obj_b.sdf(pa)[0].min()))
 
 
+# The contact normal is an SDF grid's gradient (trilinear, resolution h) at the contact: the
+# gradient of the interpolant over the contact's cell, whose 8 nodes each take the distance to
+# their nearest surface point, at most a cell diagonal (sqrt(3) h) plus the contact's own SDF
+# value beyond the contact's distance from it. So the faces that can shape the normal lie
+# within 2 sqrt(3) h + |sdf(c)| of the contact. On a face the SDF is linear and the gradient
+# exact; where nodes see different faces the interpolation mixes their normals, which leaves
+# the gradient in their cone up to the mixing weights' own variation: measured <= 0.13 deg on
+# the hits of seeds 3 and 5 (and 10-25 deg outside the cone of the body whose normal it is
+# not); 2 deg leaves a wide margin for rounding that picks other samples on another CPU.
+CONE_TOL_DEG = 2.0
+
+
+def _normal_cone_angle(obj, T_obj_world, c_w, n_w) -> float:
+    """Angle (deg) from the unit normal ``n_w`` to the cone spanned by the outward normals of
+    ``obj``'s mesh faces within ``2 sqrt(3) h + |sdf|`` of the point ``c_w`` (both world; the
+    cone's nearest direction by non-negative least squares); 90 where no face is that near."""
+    import numpy as np
+    import trimesh
+    from scipy.optimize import nnls
+
+    c = geo.transform_points(T_obj_world, c_w[None])[0]
+    n = geo.transform_vectors(T_obj_world, n_w[None])[0].numpy()
+    d = float(obj.sdf(c[None].to(obj.dtype))[0][0])
+    rho = 2.0 * math.sqrt(3.0) * obj.resolution + abs(d)
+    tri = obj.mesh.triangles
+    near = trimesh.triangles.closest_point(tri, np.repeat(c.numpy()[None], len(tri), 0))
+    N = obj.mesh.face_normals[np.linalg.norm(near - c.numpy(), axis=1) <= rho]
+    if len(N) == 0:
+        return 90.0
+    lam, _ = nnls(N.T, n)
+    proj = N.T @ lam
+    if np.linalg.norm(proj) == 0:
+        return 90.0
+    cos = float(proj @ n / (np.linalg.norm(proj) * np.linalg.norm(n)))
+    return math.degrees(math.acos(min(1.0, max(-1.0, cos))))
+
+
 def test_candidates_never_read_the_truth(rig, rig_other):
     assert not torch.equal(rig.truth.T_ee_obj["tool"], rig_other.truth.T_ee_obj["tool"])
     assert not torch.equal(rig.truth.T_ee_obj["poker"], rig_other.truth.T_ee_obj["poker"])
@@ -116,9 +153,14 @@ def test_a_hit_touches_both_true_surfaces_and_pushes_in_the_cone(rig, touches):
         # inside the cone of the contact normal used (exact), pressing into the tool by its SDF
         assert float(-(f @ n) / f.norm()) >= math.cos(math.atan(mu)) - 1e-9
         assert float(f @ n_sdf) < 0
-        # that normal is the surface's: at an edge (most hits: the wrench's 10 mm faces) any
-        # normal between the two faces' is valid, i.e. within 45 deg of the SDF gradient there
-        assert float(n @ n_sdf) >= math.cos(math.radians(45.0))
+        # that normal is one body's surface normal at the contact: the tool's outward normal
+        # (a poker sample met the tool) or the poker's inward one (a tool sample met the
+        # poker). At an edge or corner (many hits: the wrench's 10 mm faces, the poker's tip)
+        # any normal in the cone of the faces meeting there is valid, so the test is that cone
+        # (from the mesh), not an angle to the SDF gradient
+        a_tool = _normal_cone_angle(rig.tool, geo.invert(T_w_to), c, n)
+        a_poker = _normal_cone_angle(rig.poker, geo.invert(T_w_po), c, -n)
+        assert min(a_tool, a_poker) <= CONE_TOL_DEG, (a_tool, a_poker)
         F = float(f.norm()) / 1.5 ** e.info["remeasured"]
         assert lo - 1e-9 <= F <= hi + 1e-9
         assert e.poker.path.shape == (rig.config.record_poses, 4, 4)
@@ -375,3 +417,53 @@ def test_restart_replays_the_touch_stream(rig):
     b = rig.restart().touch(None)
     assert torch.equal(a.tool.wrench, b.tool.wrench) and torch.equal(a.poker.wrench, b.poker.wrench)
     assert rig.n_touches == 1
+
+
+def test_culled_collision_checks_match_brute_force(rig):
+    """The rig's checks cull by bounding spheres (sim.collision): on placements that collide
+    and that do not (the candidates' strokes, jittered by up to 0.6 rad / 4 cm), they give the
+    answers of testing every point against every primitive (gripper.points_in_primitives)."""
+    from scope_torch.sim import collision as col
+    from scope_torch.sim.gripper import points_in_primitives
+
+    ctx = rig._ctx
+    g = torch.Generator().manual_seed(7)
+    ga, gb = ctx.geometry["tool"], ctx.geometry["poker"]
+    q = rig.candidates.q_path[:, ::5].reshape(-1, 7)
+    n = q.shape[0]
+    q = q + (torch.rand(n, 7, generator=g, dtype=torch.float64) * 2 - 1) * 0.6
+    arm = ctx.arms["poker"].robot
+    q = torch.minimum(torch.maximum(q, arm.lower.double()), arm.upper.double())
+    q_a = rig.q_tool.expand(n, 7)
+    T_w_to = rig.T_world_ee_tool @ rig.tool.T_ee_obj_nominal.double()
+    tl = geo.transform_points(T_w_to, ctx.tool_pts).expand(n, -1, -1)
+    T_w_pe = ctx.arms["poker"].T_world_base @ arm.forward_kinematics(q)
+    pk = geo.transform_points(T_w_pe @ rig.poker.T_ee_obj_nominal.double(), ctx.poker_pts)
+    rep = col.collision_report(ga, q_a, gb, q, tl, pk, ctx.table_top, 0.005)
+    # reference: every sample of every row against every primitive
+    Ta, Tb = ga.world_primitives(q_a), gb.world_primitives(q)
+    Sa, Sb = ga.world_samples(Ta), gb.world_samples(Tb)
+    ia, ib = geo.invert(Ta), geo.invert(Tb)
+    aa = points_in_primitives(Sa, ib, gb.kind, gb.size, -0.005).any(-1)
+    aa |= points_in_primitives(Sb, ia, ga.kind, ga.size, -0.005).any(-1)
+    oa = points_in_primitives(tl, ib, gb.kind, gb.size, 0.0).any(-1)
+    oa |= points_in_primitives(pk, ia, ga.kind, ga.size, 0.0).any(-1)
+    assert torch.equal(rep["arm_arm"], aa) and torch.equal(rep["object_arm"], oa)
+    assert 0 < int(aa.sum()) < n and 0 < int(oa.sum()) < n, (int(aa.sum()), int(oa.sum()))
+    # the keep-out test of a rigid point set at many placements (the poker near the hand)
+    ko = ctx.keepout["tool"]
+    paths = rig.candidates.T_world_ee_path.reshape(-1, 4, 4)
+    T = geo.invert(rig.T_world_ee_tool) @ paths @ rig.poker.T_ee_obj_nominal.double()
+    T = T.clone()
+    T[:, :3, 3] += (torch.rand(len(T), 3, generator=g, dtype=torch.float64) * 2 - 1) * 0.04
+    pts = ctx.poker_pts[::3]
+    got = col.any_placed_point_in_primitives(
+        pts, T, ko.T_prim_ee, ko.kind, ko.size, -0.01, col.point_groups(pts, 0.015)
+    )
+    ref = ko.inside(geo.transform_points(T, pts), shrink=-0.01).any(-1)
+    assert torch.equal(got, ref) and 0 < int(ref.sum()) < len(T), int(ref.sum())
+    # and the world-point form, groups by default
+    got = col.any_point_in_primitives(
+        geo.transform_points(T, pts), ko.T_prim_ee, ko.kind, ko.size, -0.01
+    )
+    assert torch.equal(got, ref)

@@ -4,7 +4,9 @@ Eager PyTorch spends most of a SCOPE trial on per-op overhead: a CPFGrasp step i
 tensor ops, and a trial runs 300 of them. :mod:`scope_torch.fast` compiles (once per machine,
 on first use) a small C++ extension that runs *every* filter step of every (pose hypothesis,
 object) row in one call, with the particles' QP costs memoised per (row, surface sample), and
-a friction-cone fit kernel for the many small problems of the loop (no autograd).
+a friction-cone fit kernel for the many small problems of the loop (no autograd); and
+(``csrc/ik_kernels.cpp``) the damped-least-squares IK iterations of every row of a batch
+(``dls_ik``, used by :mod:`scope_torch.robot.ik`; the touch rig's and the samplers' IK).
 
 * ``available()`` -- the kernels could be built and loaded (a C++ compiler, ninja and Python's
   headers are needed; ``scripts/setup.sh`` and ``.ci/run`` install them). Where they are not,
@@ -56,6 +58,7 @@ __all__ = [
 ]
 
 _SRC = Path(__file__).with_name("csrc") / "cpf_kernels.cpp"
+_SOURCES = (_SRC, _SRC.with_name("ik_kernels.cpp"))
 _state: dict[str, Any] = {
     "module": None,
     "tried": False,
@@ -111,7 +114,7 @@ def build_key(
     import torch
 
     parts: dict[str, Any] = {
-        "source_sha256": hashlib.sha256(_SRC.read_bytes()).hexdigest(),
+        "source_sha256": hashlib.sha256(b"".join(p.read_bytes() for p in _SOURCES)).hexdigest(),
         "torch": {
             "version": str(torch.__version__),
             "git_version": str(getattr(torch.version, "git_version", "")),
@@ -166,7 +169,7 @@ def _build() -> Any:
         (build / "key.json").write_text(json.dumps(parts, indent=1, sort_keys=True) + "\n")
     return cpp_extension.load(
         name=name,
-        sources=[str(_SRC)],
+        sources=[str(p) for p in _SOURCES],
         extra_cflags=list(_CFLAGS),
         extra_ldflags=list(_LDFLAGS),
         build_directory=str(build),

@@ -4,14 +4,23 @@
 :func:`inverse_kinematics` here; the functions take the robot as their first argument and use
 only its kinematics (the package-internal ``Robot._fk_jac_flat``: pose and Jacobian of a flat
 batch, without the per-call input checks), its joint limits and its dtype.
+
+Where :mod:`scope_torch.fast` is enabled, the iterations of every row run in one fused C++ call
+(``dls_ik``: the same step, stop rule and clamping on the serial chain's offsets and axes, as
+pytorch-kinematics composes them) instead of ~20 small tensor ops per iteration; the eager
+loop below stays the reference and the fallback (CUDA, gradients, no compiler), and the two
+agree to rounding (tests/test_robot.py).
 """
 
 from __future__ import annotations
 
+import weakref
 from typing import Any
 
 import numpy as np
 import torch
+
+from .. import fast
 
 __all__ = ["inverse_kinematics", "pose_error", "rotation_log"]
 
@@ -125,7 +134,89 @@ def inverse_kinematics(
     return q.reshape(*batch, n), ok.reshape(batch)
 
 
+_CHAIN_ARRAYS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _chain_arrays(robot: Any, dtype: torch.dtype) -> tuple[torch.Tensor, ...] | None:
+    """The serial chain as the kernel reads it: ``(offsets (F, 4, 4), axes (F, 3), types (F,),
+    joint index (F,))`` of the frames from the base to the ee, in ``dtype`` on the CPU
+    (cached per chain); None where the chain is not one the kernel handles."""
+    chain = robot._chain(dtype, "cpu")
+    got = _CHAIN_ARRAYS.get(chain)
+    if got is None:
+        kinds = {"fixed": 0, "revolute": 1, "prismatic": 2}
+        frames = chain._serial_frames
+        offs, axes, types, qi = [], [], [], []
+        names = []
+        for f in frames:
+            jt = kinds.get(f.joint.joint_type)
+            if jt is None:
+                _CHAIN_ARRAYS[chain] = ()
+                return None
+            offs.append(chain._static_offsets[chain.frame_to_idx[f.name]])
+            ax = f.joint.axis if f.joint.axis is not None else torch.zeros(3)
+            axes.append(torch.as_tensor(ax, dtype=dtype).reshape(3))
+            types.append(jt)
+            qi.append(len(names) if jt else -1)
+            if jt:
+                names.append(f.joint.name)
+        if names != list(robot.joint_names) or len(names) > 16:
+            got = ()
+        else:
+            got = (
+                torch.stack(offs).to(dtype).contiguous(),
+                torch.stack(axes).contiguous(),
+                torch.tensor(types, dtype=torch.long),
+                torch.tensor(qi, dtype=torch.long),
+            )
+        _CHAIN_ARRAYS[chain] = got
+    return got or None
+
+
+def _use_kernel(q: torch.Tensor, Tf: torch.Tensor) -> bool:
+    return (
+        q.device.type == "cpu"
+        and q.dtype in (torch.float32, torch.float64)
+        and Tf.dtype == q.dtype
+        and not (q.requires_grad or Tf.requires_grad)
+        and fast.enabled()
+    )
+
+
 def _dls(
+    robot: Any,
+    q: torch.Tensor,
+    Tf: torch.Tensor,
+    lo: torch.Tensor,
+    hi: torch.Tensor,
+    tol: float,
+    max_iter: int,
+    damping: float,
+    max_step: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Clamped damped-least-squares iterations on rows q (M, n) towards Tf (M, 4, 4): the
+    fused kernel where it can run, else :func:`_dls_eager`. Returns q, converged (M,) and the
+    final error norm (M,)."""
+    if _use_kernel(q, Tf):
+        arrays = _chain_arrays(robot, q.dtype)
+        if arrays is not None:
+            q_, ok, err = fast.call(
+                "dls_ik",
+                q.contiguous(),
+                Tf.contiguous(),
+                lo.to(q).contiguous(),
+                hi.to(q).contiguous(),
+                *arrays,
+                float(tol),
+                int(max_iter),
+                float(damping),
+                float(max_step),
+            )
+            return q_, ok, err
+    return _dls_eager(robot, q, Tf, lo, hi, tol, max_iter, damping, max_step)
+
+
+def _dls_eager(
     robot: Any,
     q: torch.Tensor,
     Tf: torch.Tensor,

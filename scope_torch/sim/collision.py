@@ -6,6 +6,12 @@ when an object overlaps the *other* arm, or when an arm link (other than the two
 stand on it) or an object dips below the table top. Overlap between primitives is tested with a
 coarse grid of surface points of one set against the volumes of the other (both ways), which is
 conservative with a clearance of a few millimetres.
+
+The tests run on all candidates at once and are culled exactly: points are grouped (an arm's
+samples by primitive, an object's by 2 cm voxels), and a group is tested against a primitive
+only where the group's bounding sphere meets the primitive's (inflated) bounding sphere; a
+point of a group whose sphere misses cannot be inside (:func:`any_point_in_primitives`). An arm
+whose joints are the same for every candidate (the holding arm of a touch rig) is placed once.
 """
 
 from __future__ import annotations
@@ -14,9 +20,21 @@ import torch
 
 from .. import geometry as geo
 from ._common import Arm
-from .gripper import _KINDS, points_in_primitives, primitive_surface_points
+from .gripper import (
+    _KINDS,
+    _bounding_radius,
+    _inside_local,
+    points_in_primitives,
+    primitive_surface_points,
+)
 
-__all__ = ["ArmGeometry", "collision_report"]
+__all__ = [
+    "ArmGeometry",
+    "collision_report",
+    "any_point_in_primitives",
+    "any_placed_point_in_primitives",
+    "point_groups",
+]
 
 _GROUND_LINKS = ("panda_link0", "panda_link1")
 
@@ -55,6 +73,8 @@ class ArmGeometry:
         )
         self.samples_local = torch.cat(samples) if samples else torch.zeros(0, 3)
         self.ground = torch.tensor([ln in _GROUND_LINKS for ln in links], dtype=torch.bool)
+        # the samples grouped by primitive, padded: (M, L) indices into samples_local, -1 pad
+        self.groups = _pad_groups(self.sample_prim, len(links))
 
     def world_primitives(self, q: torch.Tensor) -> torch.Tensor:
         """``(B, M, 4, 4)`` world poses of the primitives at joints ``q (B, 7)``."""
@@ -70,6 +90,155 @@ class ArmGeometry:
         return (T[..., :3, :3] @ p[None, :, :, None])[..., 0] + T[..., :3, 3]
 
 
+def _pad_groups(gid: torch.Tensor, G: int) -> torch.Tensor:
+    """``(G, L)`` the indices of the members of each group ``gid (N,)`` (in order), padded with
+    -1 to the largest group's size ``L``."""
+    if G == 0 or gid.numel() == 0:
+        return torch.full((max(G, 0), 0), -1, dtype=torch.long)
+    counts = torch.bincount(gid, minlength=G)
+    order = torch.argsort(gid, stable=True)
+    start = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(gid.numel()) - start[gid[order]]
+    out = torch.full((G, int(counts.max())), -1, dtype=torch.long)
+    out[gid[order], rank] = order
+    return out
+
+
+def point_groups(points: torch.Tensor, cell: float = 0.02) -> torch.Tensor:
+    """``(G, L)`` groups of the points ``(N, 3)`` by cubic cells of side ``cell`` (m), as
+    indices padded with -1 (the grouping :func:`any_point_in_primitives` culls with)."""
+    key = torch.floor(points.detach().double() / cell).long()
+    _, gid = torch.unique(key, dim=0, return_inverse=True)
+    return _pad_groups(gid, int(gid.max()) + 1 if gid.numel() else 0)
+
+
+def any_point_in_primitives(
+    points: torch.Tensor,
+    T_prim_frame: torch.Tensor,
+    kind: torch.Tensor,
+    size: torch.Tensor,
+    shrink: float = 0.0,
+    groups: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``(B,)`` bool: some point of ``points (B, N, 3)`` (or ``(1, N, 3)``, shared) lies inside
+    one of the primitives (``T_prim_frame (B, M, 4, 4)``, ``(1, M, 4, 4)`` or ``(M, 4, 4)`` maps
+    the points' frame to each primitive's frame; ``kind``, ``size``, ``shrink`` as in
+    :func:`~scope_torch.sim.gripper.points_in_primitives`, which gives the same answer).
+
+    ``groups (G, L)`` (indices padded with -1; default :func:`point_groups` of the first row)
+    partitions the points: per row, a group's bounding sphere (its centre and largest member
+    distance in that row) is tested against each primitive's bounding sphere, and only the
+    (row, group, primitive) triples that meet are tested point by point. Exact for any
+    grouping; fast where the groups are compact."""
+    T = T_prim_frame.to(points)
+    if T.dim() == 3:
+        T = T[None]
+    Bp, N = points.shape[:2]
+    Bt = T.shape[0]
+    if Bp != Bt and 1 not in (Bp, Bt):
+        raise ValueError(f"points have {Bp} rows but T_prim_frame {Bt}: use B or 1 of each")
+    B = max(Bp, Bt)
+    out = torch.zeros(B, dtype=torch.bool, device=points.device)
+    M = kind.numel()
+    if M == 0 or N == 0 or B == 0:
+        return out
+    if groups is None:
+        groups = point_groups(points[0])
+    valid = groups >= 0
+    gp = points[:, groups.clamp_min(0)]  # (B, G, L, 3)
+    w = valid.to(points)[None, :, :, None]
+    gc = (gp * w).sum(2) / w.sum(2).clamp_min(1)  # (B, G, 3)
+    gr = torch.where(valid[None], (gp - gc[:, :, None]).norm(dim=-1), 0.0).amax(-1)  # (B, G)
+    R_t = T[..., :3, :3]
+    pc = -(R_t.transpose(-1, -2) @ T[..., :3, 3:])[..., 0]  # (B or 1, M, 3) primitive origins
+    pr = _bounding_radius(kind, size.to(points)) + max(-shrink, 0.0)  # (M,)
+    # a small slack (1 um) keeps the cull conservative under rounding
+    meet = (gc[:, :, None] - pc[:, None]).norm(dim=-1) < gr[..., None] + pr + 1e-6
+    b, g, m = torch.nonzero(meet.expand(B, -1, -1), as_tuple=True)  # (row, group, primitive)
+    if len(b) == 0:
+        return out
+    Tm = T[b if Bt > 1 else torch.zeros_like(b), m]  # (K, 4, 4)
+    p = gp[b if Bp > 1 else torch.zeros_like(b), g]  # (K, L, 3)
+    pl = torch.einsum("kij,klj->kli", Tm[:, :3, :3], p) + Tm[:, None, :3, 3]
+    inside = _inside_local(pl.transpose(0, 1), kind[m], size[m], shrink).T & valid[g]  # (K, L)
+    out[b[inside.any(-1)]] = True
+    return out
+
+
+
+
+def _distance_local(p: torch.Tensor, kind: torch.Tensor, size: torch.Tensor, shrink: float):
+    """``(K, G)`` distance from points ``p (K, G, 3)`` (each in its primitive's frame) to the
+    primitive ``kind (K,)``, ``size (K, 3)`` shrunk by ``shrink`` as :func:`_inside_local`
+    reads it (0 inside): a point of :func:`_inside_local` lies within this distance of any
+    point at most that far from it."""
+    s = size.to(p)[:, None]  # (K, 1, 3)
+    r = (s[..., 0] - shrink).clamp_min(0)
+    h = s[..., 1]
+    rxy = p[..., :2].norm(dim=-1)
+    az = p[..., 2].abs()
+    box = (p.abs() - (s - shrink)).clamp_min(0).norm(dim=-1)
+    cyl = torch.hypot((rxy - r).clamp_min(0), (az - (h - shrink)).clamp_min(0))
+    cap = (torch.hypot(rxy, (az - h).clamp_min(0)) - r).clamp_min(0)
+    sph = (p.norm(dim=-1) - r).clamp_min(0)
+    k = kind.to(p.device)[:, None]
+    return torch.where(k == 0, box, torch.where(k == 1, cyl, torch.where(k == 2, cap, sph)))
+
+
+def any_placed_point_in_primitives(
+    points: torch.Tensor,
+    T_frame_points: torch.Tensor,
+    T_prim_frame: torch.Tensor,
+    kind: torch.Tensor,
+    size: torch.Tensor,
+    shrink: float = 0.0,
+    groups: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``(B,)`` bool: the rigid point set ``points (N, 3)`` (its own frame), placed by
+    ``T_frame_points (B, 4, 4)``, has a point inside one of the primitives ``T_prim_frame
+    (M, 4, 4)`` (as :func:`any_point_in_primitives` of the placed points, which gives the same
+    answer). The groups' spheres are computed once in the points' frame and placed by their
+    centres; only the (placement, group, primitive) triples whose spheres meet place their
+    points."""
+    B = T_frame_points.shape[0]
+    out = torch.zeros(B, dtype=torch.bool, device=points.device)
+    M = kind.numel()
+    if M == 0 or points.shape[0] == 0 or B == 0:
+        return out
+    if groups is None:
+        groups = point_groups(points)
+    valid = groups >= 0
+    gp = points[groups.clamp_min(0)]  # (G, L, 3)
+    w = valid.to(points)[..., None]
+    gc = (gp * w).sum(1) / w.sum(1).clamp_min(1)  # (G, 3)
+    gr = torch.where(valid, (gp - gc[:, None]).norm(dim=-1), 0.0).amax(-1)  # (G,)
+    Tf = T_frame_points.to(points)
+    T = T_prim_frame.to(points)
+    # level 0: the whole set's sphere against each primitive, per placement: its centre's
+    # distance to the (shrunk) primitive below the radius (1 um slack against rounding)
+    c0 = points.mean(0)
+    r0 = (points - c0).norm(dim=-1).amax() + 1e-6
+    A = T[None] @ Tf[:, None]  # (B, M, 4, 4): points' frame -> each primitive
+    c0p = A[..., :3, :3] @ c0 + A[..., :3, 3]  # (B, M, 3)
+    d0 = _distance_local(c0p.transpose(0, 1), kind, size, shrink).T  # (B, M)
+    b, m = torch.nonzero(d0 < r0, as_tuple=True)
+    if len(b) == 0:
+        return out
+    # level 1: each group's sphere, for the (placement, primitive) pairs that met
+    Ab = A[b, m]  # (K1, 4, 4)
+    gcp = torch.einsum("kij,gj->kgi", Ab[:, :3, :3], gc) + Ab[:, None, :3, 3]  # (K1, G, 3)
+    d = _distance_local(gcp, kind[m], size[m], shrink)  # (K1, G)
+    k, g = torch.nonzero(d < gr + 1e-6, as_tuple=True)
+    if len(k) == 0:
+        return out
+    b, m = b[k], m[k]
+    A = Ab[k]
+    pl = torch.einsum("kij,klj->kli", A[:, :3, :3], gp[g]) + A[:, None, :3, 3]
+    inside = _inside_local(pl.transpose(0, 1), kind[m], size[m], shrink).T & valid[g]  # (K, L)
+    out[b[inside.any(-1)]] = True
+    return out
+
+
 def collision_report(
     geo_a: ArmGeometry,
     q_a: torch.Tensor,
@@ -83,25 +252,49 @@ def collision_report(
     """``{reason: (B,) bool}`` collisions of two arms at ``q_a``, ``q_b (B, 7)`` holding objects
     whose surface points are ``obj_a_points``, ``obj_b_points (B, N, 3)`` (world). Reasons:
     ``arm_arm``, ``object_arm`` (an object inside the other arm), ``table``."""
-    Ta = geo_a.world_primitives(q_a)
-    Tb = geo_b.world_primitives(q_b)
+    B = q_b.shape[0]
+    Ta = _place(geo_a, q_a)  # (B or 1, M_a, 4, 4): placed once when q_a is one configuration
+    Tb = _place(geo_b, q_b)
     Sa = geo_a.world_samples(Ta)
     Sb = geo_b.world_samples(Tb)
     inv_a, inv_b = geo.invert(Ta), geo.invert(Tb)
-    arm_arm = points_in_primitives(Sa, inv_b, geo_b.kind, geo_b.size, -clearance).any(-1)
-    arm_arm |= points_in_primitives(Sb, inv_a, geo_a.kind, geo_a.size, -clearance).any(-1)
-    obj_arm = points_in_primitives(obj_a_points, inv_b, geo_b.kind, geo_b.size, 0.0).any(-1)
-    obj_arm |= points_in_primitives(obj_b_points, inv_a, geo_a.kind, geo_a.size, 0.0).any(-1)
+    ga, gb = geo_a.groups, geo_b.groups
+
+    def hit(pts, inv, g_, other, shrink):
+        return any_point_in_primitives(pts, inv, other.kind, other.size, shrink, g_).expand(B)
+
+    arm_arm = hit(Sa, inv_b, ga, geo_b, -clearance) | hit(Sb, inv_a, gb, geo_a, -clearance)
+    oa, ob = _shared(obj_a_points), _shared(obj_b_points)
+    obj_arm = hit(oa, inv_b, _groups(oa), geo_b, 0.0) | hit(ob, inv_a, _groups(ob), geo_a, 0.0)
     out = {"arm_arm": arm_arm, "object_arm": obj_arm}
     if table_top is not None:
-        za = Sa[:, ~geo_a.ground[geo_a.sample_prim]][..., 2]
-        zb = Sb[:, ~geo_b.ground[geo_b.sample_prim]][..., 2]
-        low = (za.amin(-1) < table_top + clearance) | (zb.amin(-1) < table_top + clearance)
-        low |= (obj_a_points[..., 2].amin(-1) < table_top) | (
-            obj_b_points[..., 2].amin(-1) < table_top
-        )
+        za = Sa[:, ~geo_a.ground[geo_a.sample_prim]][..., 2].amin(-1).expand(B)
+        zb = Sb[:, ~geo_b.ground[geo_b.sample_prim]][..., 2].amin(-1).expand(B)
+        low = (za < table_top + clearance) | (zb < table_top + clearance)
+        low |= (oa[..., 2].amin(-1) < table_top).expand(B) | (
+            ob[..., 2].amin(-1) < table_top
+        ).expand(B)
         out["table"] = low
     return out
+
+
+def _place(g_: ArmGeometry, q: torch.Tensor) -> torch.Tensor:
+    """World primitives at ``q (B, 7)``; ``(1, M, 4, 4)`` when every row is the same."""
+    if q.shape[0] > 1 and bool((q == q[:1]).all()):
+        q = q[:1]
+    return g_.world_primitives(q)
+
+
+def _shared(points: torch.Tensor) -> torch.Tensor:
+    """``points (B, N, 3)`` as ``(1, N, 3)`` when every row is the same (an expanded tensor or
+    a fixed object), else unchanged."""
+    if points.shape[0] > 1 and (points.stride(0) == 0 or bool((points == points[:1]).all())):
+        return points[:1]
+    return points
+
+
+def _groups(points: torch.Tensor) -> torch.Tensor | None:
+    return point_groups(points[0]) if points.shape[0] and points.shape[1] else None
 
 
 def single_arm_report(

@@ -32,7 +32,12 @@ from ._common import (
     solve_ik,
     uniform,
 )
-from .collision import collision_report, single_arm_report
+from .collision import (
+    any_placed_point_in_primitives,
+    collision_report,
+    point_groups,
+    single_arm_report,
+)
 from .dual_arm import (
     DualArmConfig,
     _Context,
@@ -481,17 +486,23 @@ class TouchRig:
         # 3. the nominal objects stay clear of the other hand's hardware over the stroke
         sel = torch.nonzero(ok)[:, 0]
         if len(sel):
-            T_pe = paths[sel]  # (S, P, 4, 4)
+            S = len(sel)
+            T_pe = paths[sel].reshape(S * P, 4, 4)
             T_te_w = geo.invert(self.T_world_ee_tool)
-            # every third surface sample (<= 4.5 mm apart, well inside the margin)
-            pk_te = geo.transform_points(T_te_w @ T_pe @ T_pe_po, ctx.poker_pts[::3])
             ko_t, ko_p = ctx.keepout["tool"], ctx.keepout["poker"]
-            hit = ko_t.inside(pk_te, shrink=-cfg.keepout_margin).flatten(1).any(-1)
-            tl_w = geo.transform_points(self.T_world_ee_tool @ T_te_to, ctx.tool_pts[::3])
-            tl_pe = geo.transform_points(geo.invert(T_pe), tl_w)
-            hit |= ko_p.inside(tl_pe, shrink=-cfg.keepout_margin).flatten(1).any(-1)
-            ks_p = geo.transform_points(T_te_w @ T_pe, ctx.keepout_samples["poker"])
-            hit |= ko_t.inside(ks_p, -0.003).flatten(1).any(-1)
+            pts, grp = self._keepout_points()
+            m = -cfg.keepout_margin
+
+            def inside(key, T, ko, shrink):  # every placement of a rigid point set, culled
+                return any_placed_point_in_primitives(
+                    pts[key], T, ko.T_prim_ee, ko.kind, ko.size, shrink, grp[key]
+                )
+
+            # every third surface sample (<= 4.5 mm apart, well inside the margin)
+            hit = inside("poker", T_te_w @ T_pe @ T_pe_po, ko_t, m)
+            hit |= inside("tool", geo.invert(T_pe) @ self.T_world_ee_tool @ T_te_to, ko_p, m)
+            hit |= inside("poker_hw", T_te_w @ T_pe, ko_t, -0.003)
+            hit = hit.reshape(S, P).any(-1)
             st["rejected_gripper"] += int(hit.sum())
             ok[sel] = ~hit
         # 4. IK at the target (home and random starts from the arm stream), then along the path
@@ -547,6 +558,19 @@ class TouchRig:
             st["rejected_arm_collision"] += int(bad.sum())
             ok[sel] = ~bad
         return ok, paths, q_all, s_target
+
+    def _keepout_points(self) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """The rigid point sets of the keep-out test (every third surface sample of each
+        object, the poking hand's hardware samples) and their 1.5 cm groups (built once)."""
+        if not hasattr(self, "_ko_pts"):
+            ctx = self._ctx
+            pts = {
+                "poker": ctx.poker_pts[::3],
+                "tool": ctx.tool_pts[::3],
+                "poker_hw": ctx.keepout_samples["poker"].to(torch.float64),
+            }
+            self._ko_pts = (pts, {k: point_groups(v, 0.015) for k, v in pts.items()})
+        return self._ko_pts
 
     def _rand_q(self, m: int, k: int) -> torch.Tensor:
         return torch.rand(m, k, 7, generator=self._g_arm_ik, dtype=torch.float64)

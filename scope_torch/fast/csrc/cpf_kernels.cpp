@@ -711,10 +711,13 @@ std::vector<torch::Tensor> min_sdf(torch::Tensor T_rel, torch::Tensor pts, torch
 
 }  // namespace
 
+void register_ik_kernels(pybind11::module_& m);  // ik_kernels.cpp
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("cpf_filter", &cpf_filter, "every CPFGrasp step of every row, fused");
   m.def("cost_table", &cost_table, "QP cost of every region sample under every hypothesis");
   m.def("area_below", &area_below, "penetrated area per placement (clustered SDF queries)");
   m.def("min_sdf", &min_sdf, "smallest SDF value over placed points, per placement");
   m.def("cone_fit_frames", &cone_fit_frames, "friction-cone fit from contact frames");
+  register_ik_kernels(m);
 }
