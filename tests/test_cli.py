@@ -220,7 +220,7 @@ OWN = {
     "prior": {"--checkpoint", "--n-opp", "--n-os", "--n-cs", "--n-clp", "--eta-prior"}
     | {"--tool", "--poker"},
 }
-COMMON = {"--trials", "--seed", "--json", "--quiet", "--threads"}
+COMMON = {"--trials", "--seed", "--json", "--quiet", "--threads", "--ray", "--chunk"}
 FOREIGN = {
     "cpfgrasp": ["--measurement", "window"],
     "ablation": ["--extended"],
