@@ -22,6 +22,7 @@ import torch
 
 from .. import geometry as geo
 from ..events import ContactEvent, GroundTruth
+from ..planning import TouchCandidates
 from . import noise as nz
 from ._common import (
     SimulationError,
@@ -133,77 +134,6 @@ class RigTruth:
     T_ee_obj: dict[str, torch.Tensor]
     xzt: dict[str, torch.Tensor]
     T_cal: dict[str, torch.Tensor]
-
-
-@dataclass
-class TouchCandidates:
-    """Commandable pokes (a batch of K, or one when indexed), defined from what the robot
-    knows: the nominal grasps and the arm poses, never the true grasps.
-
-    A candidate moves the poking hand along a straight stroke so that, with the *nominal*
-    grasps, a chosen point of the poker meets a chosen point of the tool:
-
-    Attributes:
-        part: ``"tip"`` (the poker's apex leads) or ``"shaft"`` (the side of the rod leads,
-            ``shaft_offset`` from the apex; the rod lies across the approach: it resolves the
-            poker's rotation about its tip), one per candidate.
-        shaft_offset: ``(K,)`` m (0 for tip pokes).
-        target_ee: ``(K, 3)`` the target on the nominal tool surface, tool arm's E frame.
-        direction_ee: ``(K, 3)`` unit approach direction, tool arm's E frame.
-        axis_ee: ``(K, 3)`` the poker's axis (its E z) at the target, tool arm's E frame.
-        aim_poker: ``(K, 3)`` the aimed point of the poker, poker's object frame.
-        T_world_ee_path: ``(K, P, 4, 4)`` the commanded poking-hand poses, world frame: the
-            stroke from ``standoff`` before the target to ``travel`` past it.
-        q_path: ``(K, P, 7)`` the poking arm's joint vectors realising them (IK within the
-            limits, no arm-arm, object-arm or table collision, the nominal poker clear of the
-            holding hand's hardware; the only contact with the nominal grasps is the target).
-        s_target: ``(K,)`` the path parameter where the aimed points meet (nominal).
-        standoff, travel: ``(K,)`` m.
-        T_world_ee_tool: ``(4, 4)`` the holding hand's (fixed) pose; ``q_tool (7,)``.
-    """
-
-    part: tuple[str, ...] | str
-    shaft_offset: torch.Tensor
-    target_ee: torch.Tensor
-    direction_ee: torch.Tensor
-    axis_ee: torch.Tensor
-    aim_poker: torch.Tensor
-    T_world_ee_path: torch.Tensor
-    q_path: torch.Tensor
-    s_target: torch.Tensor
-    standoff: torch.Tensor
-    travel: torch.Tensor
-    T_world_ee_tool: torch.Tensor
-    q_tool: torch.Tensor
-
-    _BATCHED = (
-        "shaft_offset",
-        "target_ee",
-        "direction_ee",
-        "axis_ee",
-        "aim_poker",
-        "T_world_ee_path",
-        "q_path",
-        "s_target",
-        "standoff",
-        "travel",
-    )
-
-    @property
-    def batched(self) -> bool:
-        return not isinstance(self.part, str)
-
-    def __len__(self) -> int:
-        if not self.batched:
-            raise TypeError("a single TouchCandidates entry has no len()")
-        return len(self.part)
-
-    def __getitem__(self, i: Any) -> TouchCandidates:
-        if not self.batched:
-            raise TypeError("a single TouchCandidates entry cannot be indexed")
-        i = _check_index(i, len(self), "i")
-        kw = {k: getattr(self, k)[i] for k in self._BATCHED}
-        return replace(self, part=self.part[i], **kw)
 
 
 def _check_index(i: Any, n: int, name: str) -> int:
@@ -719,7 +649,9 @@ class TouchRig:
         return self
 
     def touch(self, i: Any = None) -> ContactEvent:
-        """Execute candidate ``i`` (``None``: the standard first poke) with the hidden grasps.
+        """Execute candidate ``i`` with the hidden grasps: an index into ``rig.candidates``,
+        ``None`` (the standard first poke), or any single :class:`TouchCandidates` element (e.g.
+        a planned one, :func:`scope_torch.plan_touches`; ``info["candidate"]`` is then None).
 
         Returns a ContactEvent: ``miss`` (measured: the contact-force test failed on an
         arm), both arms' calibrated wrenches, ``poker.path`` (the hand poses from the
@@ -729,6 +661,20 @@ class TouchRig:
         """
         if i is None:
             cand, index = self.first, None
+        elif isinstance(i, TouchCandidates):
+            if i.batched:
+                raise TypeError(
+                    "touch takes one candidate (an element of a TouchCandidates, e.g. cands[j]), "
+                    f"got a batch of {len(i)}"
+                )
+            if not torch.allclose(
+                i.T_world_ee_tool.to(self.T_world_ee_tool), self.T_world_ee_tool, atol=1e-9
+            ):
+                raise ValueError(
+                    "touch: the candidate was planned for another holding-hand pose "
+                    "(candidate.T_world_ee_tool differs from the rig's)"
+                )
+            cand, index = i, None
         else:
             index = _check_index(i, len(self.candidates), "i")
             cand = self.candidates[index]

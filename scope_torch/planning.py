@@ -1,0 +1,1005 @@
+"""Planning the next pokes from the current belief: :func:`plan_touches`.
+
+After a touch the robot knows the in-hand poses to a few millimetres and degrees
+(:attr:`ScopeResult.poses`, the kept pose pairs, or the posterior samples). A poke planned for
+the *nominal* grasp (the touch rig's fixed candidates) aims at a tool that is not there; a poke
+planned from the belief aims at the tool where the belief places it, and its stroke is long
+enough to meet the tool wherever the belief allows it to be.
+
+:func:`plan_touches` reads only the result and its latest event (both arms' hand poses and
+joint states, the object models) and the rig description of ``robots/`` (the arms' URDFs, base
+poses, the table): never an event's truth or info, nothing from :mod:`scope_torch.sim`. It runs
+in a fixed number of batched stages (no Python loop over proposals or trials):
+
+1. **Proposals** (``PlanConfig.proposals`` per trial): a point of the tool's surface (its
+   surface samples, object frame) placed by the belief mean; tip pokes (the poker's apex
+   leads, approach within ``tip_tilt`` of the inward normal) and shaft pokes (the rod's side
+   ``shaft_offset`` behind the apex leads, the rod across the approach, within
+   ``shaft_tilt``), with random rolls. Rim points (normals within ``rim_angle`` of the grasp
+   plane, the hand's x-z plane) are drawn ``rim_share`` of the time, from face interiors (at
+   least ``edge_margin`` from the nearest sample of another face, a normal more than
+   ``edge_angle`` away).
+2. **Cheap checks** on all proposals: the poking hand approaches from its own side (its z
+   within ``approach_cone`` of the shoulder-to-hand line), and the poker, at the stroke's
+   start, target and end under the belief mean, stays ``keepout_margin`` clear of the holding
+   hand's hardware (the collision primitives of every link rigidly attached to its E frame),
+   and the tool clear of the poking hand's.
+3. **A preliminary score** picks a shortlist (``shortlist`` x k): rim and face-interior
+   targets, far from the earlier contacts (their points on the tool under the belief mean) and
+   with poking-hand orientations far from the earlier touches' (so that the poker's offset and
+   the tool's separate).
+4. **The belief's prediction** (:func:`scope_torch.stroke.stroke_contact`, batched over
+   shortlist x kept pairs, on a long stroke from ``standoff_max`` before the target to
+   ``travel_max`` past it): each pair's hit, first-contact distance, contact normal and point.
+   A candidate's **standoff** is ``standoff_min`` or the earliest predicted contact plus
+   ``travel_margin``, its **travel** the latest predicted contact plus ``travel_margin`` (a
+   guarded move: it stops at the first contact, so the travel only bounds how far it goes
+   when the tool is not there). The final score adds the predicted hit probability and the
+   share of predicted hits on the target's own face, ``edge_margin`` clear of its edges,
+   under the whole belief.
+5. **Realisation** of the shortlist's strokes (``path_poses`` poses from the standoff to the
+   travel): batched IK (the arm's damped least squares, from the poking arm's joints at the
+   latest touch and from its home joints) within the joint limits (``limit_margin``), joints
+   continuous along the stroke (``max_joint_step``); the poker clear of the holding hand's
+   hardware by ``keepout_margin`` under every kept pair's poses at three stroke poses; and both
+   whole arms at the stroke's start, target and end: arm-arm (``arm_clearance``),
+   object-arm and table.
+6. **Choice** of ``k`` among the realisable ones: greedily by score, each pick lowering the
+   score of the candidates aimed near it (``spread``), so that the set covers several faces.
+
+Why the planner keeps off edges: at an edge or corner the contact normal is any in a cone
+between the faces' normals, while the estimator's contact model takes the tool SDF's gradient
+at the contact (docs/multitouch.md: "The contact model at the truth"); a contact there is
+misfitted even at the true poses. A face interior has one normal, and rim faces (normals in the
+grasp plane) constrain the in-plane pose (x, z, theta) directly, where the broad faces
+(normals along the finger axis) do it only through the holding arm's noisy wrench.
+
+Why the margins: ``keepout_margin`` (10 mm, as the touch rig's) covers the belief's spread of
+the poker's pose in the holding hand's frame (posterior standard deviations of 3-6 mm after a
+few touches) on top of the hardware's primitives; the check runs under every kept pair.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+import torch
+
+from . import geometry as geo
+from .robot.surfaces import primitive_sdf, sample_primitive_surface
+from .stroke import axis_angle, stroke_contact
+
+__all__ = [
+    "PlanConfig",
+    "PlanningError",
+    "TouchCandidates",
+    "edge_distance",
+    "plan_touches",
+    "posterior_spread",
+    "touch_done",
+]
+
+
+class PlanningError(RuntimeError):
+    """No realisable poke was found for a trial."""
+
+
+# ------------------------------------------------------------------------------------------
+# candidates
+# ------------------------------------------------------------------------------------------
+def _check_index(i: Any, n: int, name: str) -> int:
+    if isinstance(i, torch.Tensor) and i.numel() == 1 and not i.is_floating_point():
+        i = int(i)
+    if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer candidate index in [0, {n - 1}], got {i!r}")
+    if not 0 <= int(i) < n:
+        raise IndexError(f"{name} = {int(i)} is out of range: candidates are 0 .. {n - 1}")
+    return int(i)
+
+
+@dataclass
+class TouchCandidates:
+    """Commandable pokes (a batch of K, or one when indexed): the touch rig's fixed candidates
+    (:class:`scope_torch.sim.TouchRig`, from the nominal grasps) or planned ones
+    (:func:`plan_touches`, from the belief). Any executor runs ``T_world_ee_path`` /
+    ``q_path`` as a guarded move: until the first contact, at most to the path's end.
+
+    Attributes:
+        part: ``"tip"`` (the poker's apex leads) or ``"shaft"`` (the side of the rod leads,
+            ``shaft_offset`` from the apex; the rod lies across the approach), one per
+            candidate.
+        shaft_offset: ``(K,)`` m (0 for tip pokes).
+        target_ee: ``(K, 3)`` the target on the tool surface (nominal, or the belief mean's),
+            tool arm's E frame.
+        direction_ee: ``(K, 3)`` unit approach direction, tool arm's E frame.
+        axis_ee: ``(K, 3)`` the poker's axis (its E z) at the target, tool arm's E frame.
+        aim_poker: ``(K, 3)`` the aimed point of the poker, poker's object frame.
+        T_world_ee_path: ``(K, P, 4, 4)`` the commanded poking-hand poses, world frame: the
+            stroke from ``standoff`` before the target to ``travel`` past it.
+        q_path: ``(K, P, 7)`` the poking arm's joint vectors realising them (IK within the
+            limits, no arm-arm, object-arm or table collision, the poker clear of the holding
+            hand's hardware).
+        s_target: ``(K,)`` the path parameter where the aimed points meet (nominal or belief
+            mean).
+        standoff, travel: ``(K,)`` m.
+        T_world_ee_tool: ``(4, 4)`` the holding hand's (fixed) pose; ``q_tool (7,)``.
+        p_hit: ``(K,)`` planned pokes: the belief's predicted hit probability (None for the
+            rig's).
+        score: ``(K,)`` planned pokes: the planner's score (None for the rig's).
+        info: planning statistics and timing (planned pokes; shared by the entries).
+    """
+
+    part: tuple[str, ...] | str
+    shaft_offset: torch.Tensor
+    target_ee: torch.Tensor
+    direction_ee: torch.Tensor
+    axis_ee: torch.Tensor
+    aim_poker: torch.Tensor
+    T_world_ee_path: torch.Tensor
+    q_path: torch.Tensor
+    s_target: torch.Tensor
+    standoff: torch.Tensor
+    travel: torch.Tensor
+    T_world_ee_tool: torch.Tensor
+    q_tool: torch.Tensor
+    p_hit: torch.Tensor | None = None
+    score: torch.Tensor | None = None
+    info: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    _BATCHED = (
+        "shaft_offset",
+        "target_ee",
+        "direction_ee",
+        "axis_ee",
+        "aim_poker",
+        "T_world_ee_path",
+        "q_path",
+        "s_target",
+        "standoff",
+        "travel",
+    )
+    _OPTIONAL = ("p_hit", "score")
+
+    @property
+    def batched(self) -> bool:
+        return not isinstance(self.part, str)
+
+    def __len__(self) -> int:
+        if not self.batched:
+            raise TypeError("a single TouchCandidates entry has no len()")
+        return len(self.part)
+
+    def __getitem__(self, i: Any) -> TouchCandidates:
+        if not self.batched:
+            raise TypeError("a single TouchCandidates entry cannot be indexed")
+        i = _check_index(i, len(self), "i")
+        kw = {k: getattr(self, k)[i] for k in self._BATCHED}
+        kw.update({k: getattr(self, k)[i] for k in self._OPTIONAL if getattr(self, k) is not None})
+        return replace(self, part=self.part[i], **kw)
+
+
+# ------------------------------------------------------------------------------------------
+# options
+# ------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PlanConfig:
+    """Options of :func:`plan_touches` (SI units, angles in radians; see the module doc)."""
+
+    proposals: int = 256
+    shortlist: int = 2
+    path_poses: int = 10
+    standoff_min: float = 0.02
+    standoff_max: float = 0.05
+    travel_max: float = 0.04
+    travel_margin: float = 0.005
+    shaft_fraction: float = 1.0 / 3.0
+    tip_tilt: float = math.radians(30.0)
+    shaft_tilt: float = math.radians(20.0)
+    shaft_offset: tuple[float, float] = (0.006, 0.016)
+    rim_share: float = 0.75
+    rim_angle: float = math.radians(20.0)
+    edge_angle: float = math.radians(30.0)
+    edge_margin: float = 0.002
+    keepout_margin: float = 0.01
+    arm_clearance: float = 0.005
+    approach_cone: float = math.radians(80.0)
+    max_joint_step: float = 0.15
+    limit_margin: float = 1e-3
+    ik_iters: int = 60
+    spread: float = 0.015
+    predict_points: tuple[int, int] = (150, 300)
+    wide_draws: int = 16
+    wide_floor: tuple[float, float] = (0.005, math.radians(5.0))
+    filter_floor: tuple[float, float] = (0.015, math.radians(15.0))
+    wide_scale: float = 2.0
+    wide_share: float = 0.5
+    target_tol: float = 0.003
+    rig: str | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("proposals", "shortlist", "path_poses", "ik_iters"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"PlanConfig.{name} must be an integer >= 1, got {v!r}")
+        if self.path_poses < 2:
+            raise ValueError(f"PlanConfig.path_poses must be >= 2, got {self.path_poses}")
+        for name in (
+            "standoff_min",
+            "standoff_max",
+            "travel_max",
+            "travel_margin",
+            "keepout_margin",
+            "arm_clearance",
+            "edge_margin",
+            "spread",
+        ):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"PlanConfig.{name} must be a finite length >= 0 (m), got {v!r}")
+        if not 0 < self.standoff_min <= self.standoff_max:
+            raise ValueError("PlanConfig: need 0 < standoff_min <= standoff_max")
+        if not self.travel_max > self.travel_margin:
+            raise ValueError("PlanConfig: need travel_max > travel_margin")
+        for name in ("shaft_fraction", "rim_share"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"PlanConfig.{name} must be in [0, 1]")
+        lo, hi = (float(x) for x in self.shaft_offset)
+        if not 0 <= lo <= hi:
+            raise ValueError("PlanConfig.shaft_offset must satisfy 0 <= low <= high")
+
+
+# ------------------------------------------------------------------------------------------
+# the robots' geometry (robots/ only)
+# ------------------------------------------------------------------------------------------
+_GROUND_LINKS = ("panda_link0", "panda_link1")
+
+
+class _ArmShape:
+    """An arm's collision primitives (URDF) as the planner checks them: the round ones
+    (capsules; cylinders and spheres by their bounding capsules) as segments with radii, the
+    boxes by surface samples (1 cm) and their exact signed distance; and the primitives of the
+    links rigidly attached to its E frame (its hand's hardware), in E."""
+
+    def __init__(self, robot: Any, T_world_base: torch.Tensor, q_home: torch.Tensor, width):
+        self.robot, self.width = robot, float(width)
+        self.T_wb = T_world_base.to(torch.float64)
+        self.q_home = q_home.to(torch.float64)
+        prims = [
+            (p["link"], p["type"], dict(p["params"]), p["T_link_prim"].to(torch.float64))
+            for p in robot.collision_primitives
+            if p["type"] in ("box", "cylinder", "capsule", "sphere")
+        ]
+        self.links = sorted({ln for ln, *_ in prims}, key=[ln for ln, *_ in prims].index)
+        li = {ln: i for i, ln in enumerate(self.links)}
+        seg_link, seg_T, seg_h, seg_r, seg_up = [], [], [], [], []
+        box_link, box_pts, box_prims = [], [], []
+        for ln, kind, par, T in prims:
+            if kind == "box" and ln in _GROUND_LINKS:
+                continue  # the bases stand on the table, 1.1 m apart
+            if kind == "box":
+                p, _n = sample_primitive_surface(kind, par, 0.01)
+                p = torch.as_tensor(p, dtype=torch.float64) @ T[:3, :3].T + T[:3, 3]
+                box_pts.append(p)
+                box_link.append(torch.full((len(p),), li[ln], dtype=torch.long))
+                box_prims.append((li[ln], par, geo.invert(T)))
+                continue
+            h = 0.0 if kind == "sphere" else par["length"] / 2
+            seg_link.append(li[ln])
+            seg_T.append(T)
+            seg_h.append(h)
+            seg_r.append(par["radius"])
+            seg_up.append(ln not in _GROUND_LINKS)
+        self.seg_link = torch.tensor(seg_link, dtype=torch.long)
+        self.seg_T = torch.stack(seg_T)
+        self.seg_h = torch.tensor(seg_h, dtype=torch.float64)
+        self.seg_r = torch.tensor(seg_r, dtype=torch.float64)
+        self.seg_up = torch.tensor(seg_up)
+        self.box_link = torch.cat(box_link) if box_link else torch.zeros(0, dtype=torch.long)
+        self.box_pts = torch.cat(box_pts) if box_pts else torch.zeros(0, 3, dtype=torch.float64)
+        self.box_prims = box_prims
+        # the hand's hardware: links whose pose in E does not depend on the joints
+        qs = torch.stack((self.q_home, (robot.lower + robot.upper).double() / 2))
+        poses = robot.link_poses(qs, width=self.width)
+        T_be = robot.forward_kinematics(qs)
+        self.hand = []
+        for link, kind, par, T_lp in prims:
+            T_el = geo.invert(T_be) @ poses[link]
+            if float((T_el[0] - T_el[1]).abs().amax()) < 1e-9:
+                self.hand.append((kind, par, geo.invert(T_el[0] @ T_lp)))  # E -> primitive
+
+    def place(self, q: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The arm at joints ``q (N, 7)``: segments ``a, b (N, G, 3)``, box samples ``(N, Q,
+        3)`` and the link poses ``(N, L, 4, 4)``, world frame."""
+        poses = self.robot.link_poses(q, width=self.width)
+        T_l = self.T_wb @ torch.stack([poses[ln] for ln in self.links], 1)  # (N, L, 4, 4)
+        T_s = T_l[:, self.seg_link] @ self.seg_T  # (N, G, 4, 4)
+        ax = T_s[..., :3, 2] * self.seg_h[:, None]
+        c = T_s[..., :3, 3]
+        Tb = T_l[:, self.box_link]
+        xb = (Tb[..., :3, :3] @ self.box_pts[:, :, None])[..., 0] + Tb[..., :3, 3]
+        return {"a": c - ax, "b": c + ax, "box": xb, "T_link": T_l}
+
+    def box_sdf(self, x: torch.Tensor, placed: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``(N, S)`` smallest signed distance of world points ``x (N, S, 3)`` to the boxes."""
+        out = torch.full(x.shape[:-1], math.inf, dtype=x.dtype)
+        for li, par, T_pl in self.box_prims:
+            T = T_pl @ geo.invert(placed["T_link"][:, li])  # world -> box frame
+            xl = (T[:, None, :3, :3] @ x[..., None])[..., 0] + T[:, None, :3, 3]
+            out = torch.minimum(out, primitive_sdf("box", par, xl))
+        return out
+
+    def hand_sdf(self, x_ee: torch.Tensor) -> torch.Tensor:
+        """``(...)`` smallest signed distance of points ``x_ee (..., 3)`` (the arm's E frame)
+        to its hand's hardware."""
+        out = torch.full(x_ee.shape[:-1], math.inf, dtype=x_ee.dtype)
+        for kind, par, T_pe in self.hand:
+            xl = x_ee @ T_pe[:3, :3].T + T_pe[:3, 3]
+            out = torch.minimum(out, primitive_sdf(kind, par, xl))
+        return out
+
+
+def _point_segment(x: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``(N, S, G)`` distances of points ``x (N, S, 3)`` to segments ``a, b (N, G, 3)``."""
+    ab = b - a
+    t = ((x[:, :, None] - a[:, None]) * ab[:, None]).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-18)[
+        :, None
+    ]
+    p = a[:, None] + t.clamp(0, 1)[..., None] * ab[:, None]
+    return (x[:, :, None] - p).norm(dim=-1)
+
+
+def _segment_segment(a0, a1, b0, b1) -> torch.Tensor:
+    """``(N, G, H)`` distances between segments ``a0, a1 (N, G, 3)`` and ``b0, b1 (N, H, 3)``:
+    the closest points' parameters in closed form, clamped (Ericson, Real-Time Collision
+    Detection 5.1.9), and, as a guard, the distances of the four end points."""
+    d1 = (a1 - a0)[:, :, None]
+    d2 = (b1 - b0)[:, None]
+    r = a0[:, :, None] - b0[:, None]
+    aa = (d1 * d1).sum(-1).clamp_min(1e-18)
+    ee = (d2 * d2).sum(-1).clamp_min(1e-18)
+    f = (d2 * r).sum(-1)
+    c = (d1 * r).sum(-1)
+    bb = (d1 * d2).sum(-1)
+    den = aa * ee - bb * bb
+    s = torch.where(den > 1e-18, ((bb * f - c * ee) / den.clamp_min(1e-18)), 0 * den).clamp(0, 1)
+    t = (bb * s + f) / ee
+    s = torch.where(
+        t < 0, (-c / aa).clamp(0, 1), torch.where(t > 1, ((bb - c) / aa).clamp(0, 1), s)
+    )
+    t = t.clamp(0, 1)
+    p = a0[:, :, None] + s[..., None] * d1
+    q = b0[:, None] + t[..., None] * d2
+    return (p - q).norm(dim=-1)
+
+
+@lru_cache(maxsize=8)
+def _rig(path: str | None, width_tool: float, width_poker: float) -> dict[str, Any]:
+    from .robot.rig import load_rig
+
+    rig = load_rig(path)
+    arms = {}
+    for k, w in (("tool", width_tool), ("poker", width_poker)):
+        a = rig.arms[k]
+        arms[k] = _ArmShape(a.robot, a.T_world_base, a.q_home, w)
+    shoulder = {
+        k: (rig.arms[k].T_world_base @ torch.tensor([0.0, 0.0, 0.333, 1.0], dtype=torch.float64))[
+            :3
+        ]
+        for k in arms
+    }
+    table = getattr(rig, "table", None)
+    return {
+        "arms": arms,
+        "shoulder": shoulder,
+        "table_top": None if table is None else float(table.top_height),
+    }
+
+
+# ------------------------------------------------------------------------------------------
+# the objects' geometry
+# ------------------------------------------------------------------------------------------
+def _cached(obj: Any, key: Any, fn: Any) -> Any:
+    tables = getattr(obj, "derived_tables", None)
+    if isinstance(tables, dict) and key in tables:
+        return tables[key]
+    v = fn()
+    if isinstance(tables, dict):
+        tables[key] = v
+    return v
+
+
+def edge_distance(obj: Any, edge_angle: float = math.radians(30.0)) -> torch.Tensor:
+    """``(N,)`` for each surface sample of ``obj``: the distance (m) to the nearest sample of
+    another face, i.e. whose normal is more than ``edge_angle`` from its own (an upper bound
+    of the distance to the edge, within the samples' spacing). Cached on the model."""
+
+    def build() -> torch.Tensor:
+        from scipy.spatial import cKDTree
+
+        p = obj.surface_points.detach().double().cpu().numpy()
+        n = obj.surface_normals.detach().double().cpu().numpy()
+        tree = cKDTree(p)
+        out = np.full(len(p), np.inf)
+        # nearest neighbours in growing shells until each sample finds one of another face
+        for k in (16, 64, 256, len(p)):
+            todo = np.nonzero(~np.isfinite(out))[0]
+            if len(todo) == 0:
+                break
+            kk = min(k, len(p))
+            d, j = tree.query(p[todo], k=kk)
+            d, j = d.reshape(len(todo), kk), j.reshape(len(todo), kk)
+            other = (n[j] * n[todo, None]).sum(-1) < math.cos(edge_angle)
+            hit = other.any(1)
+            first = other.argmax(1)
+            out[todo[hit]] = d[hit, first[hit]]
+        return torch.as_tensor(out)
+
+    return _cached(obj, ("edge_distance", round(float(edge_angle), 9)), build)
+
+
+def _poker_geometry(poker: Any) -> dict[str, torch.Tensor]:
+    """The poker's axis (its E z), apex and contact-region samples in its object frame."""
+
+    def build() -> dict[str, torch.Tensor]:
+        T = poker.T_ee_obj_nominal.to(torch.float64)
+        axis = T[2, :3]
+        pts = poker.surface_points.to(torch.float64)
+        reg = poker.contact_region.to(torch.bool)
+        h = pts @ axis
+        i = int(torch.nonzero(reg)[:, 0][h[reg].argmax()])
+        x = T[0, :3] - (T[0, :3] @ axis) * axis
+        return {"axis": axis, "apex": pts[i], "region": pts[reg], "u0": x / x.norm()}
+
+    return _cached(poker, ("plan_poker_geometry",), build)
+
+
+def _shaft_radius(g: dict[str, torch.Tensor], offset: torch.Tensor) -> torch.Tensor:
+    rel = g["region"] - g["apex"]
+    along = -(rel @ g["axis"])
+    radial = (rel + along[:, None] * g["axis"]).norm(dim=-1)
+    near = (along[None] - offset.reshape(-1)[:, None]).abs() < 1e-3
+    r = torch.where(near, radial[None], torch.zeros_like(radial)[None]).amax(-1)
+    return r.reshape(offset.shape)
+
+
+# ------------------------------------------------------------------------------------------
+# the belief
+# ------------------------------------------------------------------------------------------
+def posterior_spread(result: Any) -> dict[str, torch.Tensor]:
+    """``{"poker", "tool"}: (..., 3)`` the belief's standard deviations of each object's
+    hand-plane pose ``(x, z, theta)`` (m, m, rad): the posterior chains' (``result.posterior
+    ["sd_*"]``) where they ran, else the weighted spread of the kept pose pairs (theta: the
+    circular standard deviation about the weighted mean)."""
+    out = {}
+    for k, b in result.poses.items():
+        x = b.xzt.to(torch.float64)
+        w = b.weights.to(torch.float64)
+        w = w / w.sum(-1, keepdim=True)
+        m = (w[..., None] * x[..., :2]).sum(-2, keepdim=True)
+        sd_xz = ((w[..., None] * (x[..., :2] - m) ** 2).sum(-2)).sqrt()
+        c = (w * torch.cos(x[..., 2])).sum(-1)
+        s = (w * torch.sin(x[..., 2])).sum(-1)
+        r = torch.sqrt(c**2 + s**2).clamp(1e-12, 1.0)
+        sd_t = torch.sqrt(-2.0 * torch.log(r))
+        out[k] = torch.cat((sd_xz, sd_t[..., None]), -1)
+    post = getattr(result, "posterior", None)
+    if post is not None:
+        u = post["used"].to(torch.bool)[..., None]
+        out = {k: torch.where(u, post[f"sd_{k}"].to(v), v) for k, v in out.items()}
+    return out
+
+
+def touch_done(
+    result: Any,
+    sd_trans: float = 0.002,
+    sd_rot: float = math.radians(1.5),
+    budget: int | None = None,
+) -> torch.Tensor:
+    """``(...)`` bool: stop touching, because the tool's belief is tight (its posterior
+    standard deviations of x and z at most ``sd_trans`` m and of theta at most ``sd_rot``
+    rad, :func:`posterior_spread`) or the touch budget is spent (``len(result.events) >=
+    budget``). Only a posterior's spread counts (the several-touch search's chains,
+    ``result.posterior["used"]``): the filter's kept pairs after one touch are far narrower
+    than its error (docs/multitouch.md, "Planning the next touches")."""
+    if not (sd_trans >= 0 and sd_rot >= 0):
+        raise ValueError(f"sd_trans and sd_rot must be >= 0, got {sd_trans!r}, {sd_rot!r}")
+    if budget is not None and (isinstance(budget, bool) or int(budget) < 1):
+        raise ValueError(f"budget must be None or an integer >= 1, got {budget!r}")
+    sd = posterior_spread(result)["tool"]
+    done = (sd[..., :2] <= sd_trans).all(-1) & (sd[..., 2] <= sd_rot)
+    post = getattr(result, "posterior", None)  # the filter's kept pairs are no posterior
+    done &= torch.zeros_like(done) if post is None else post["used"].to(torch.bool)
+    if budget is not None and len(result.events) >= int(budget):
+        done = torch.ones_like(done)
+    return done
+
+
+# ------------------------------------------------------------------------------------------
+# the planner
+# ------------------------------------------------------------------------------------------
+def _unit(v: torch.Tensor) -> torch.Tensor:
+    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def _frame(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Rotations with columns ``(b', a x b', a)``: z along unit ``a``, x along ``b`` made
+    orthogonal to ``a``."""
+    b = _unit(b - (b * a).sum(-1, keepdim=True) * a)
+    return torch.stack((b, torch.linalg.cross(a, b), a), -1)
+
+
+def _rot_angle(Ra: torch.Tensor, Rb: torch.Tensor) -> torch.Tensor:
+    tr = (Ra.transpose(-1, -2) @ Rb).diagonal(dim1=-2, dim2=-1).sum(-1)
+    return torch.acos(((tr - 1) / 2).clamp(-1.0, 1.0))
+
+
+def _check_result(result: Any) -> None:
+    if not getattr(result, "events", None):
+        raise ValueError("plan_touches needs a result that has seen at least one touch")
+    ev = result.events[-1]
+    for arm in ("poker", "tool"):
+        if getattr(ev, arm).q is None:
+            raise ValueError(
+                f"plan_touches: the latest event's {arm} arm has no joint state (event.{arm}.q): "
+                "the planner needs both arms' joints"
+            )
+
+
+def plan_touches(
+    result: Any,
+    k: int = 24,
+    seed: int | None = None,
+    config: PlanConfig | None = None,
+    **options: Any,
+) -> TouchCandidates | list[TouchCandidates]:
+    """``k`` realisable pokes aimed at the tool surface as the belief of ``result`` places it
+    (see the module doc for the stages, checks and margins). ``seed`` seeds the proposals
+    (the same result and seed give the same plan). ``config``: a :class:`PlanConfig`;
+    ``options`` override its fields. Returns a :class:`TouchCandidates` of ``k`` pokes for a
+    single-trial result, a list of them (one per trial) for a batched one (trial batch
+    ``(B,)``); ``info`` holds the planning time and the stages' survivors. Raises
+    :class:`PlanningError` when a trial has no realisable poke; a trial with fewer than ``k``
+    repeats its best ones (``info["repeated"]``)."""
+    t0 = time.perf_counter()
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k must be an integer >= 1, got {k!r}")
+    cfg = config if config is not None else PlanConfig()
+    if not isinstance(cfg, PlanConfig):
+        raise TypeError(f"config must be a PlanConfig, got {type(cfg).__name__}")
+    if options:
+        cfg = replace(cfg, **options)
+    _check_result(result)
+    ev = result.events[-1]
+    batch = tuple(ev.batch_shape)
+    if len(batch) > 1:
+        raise ValueError(f"plan_touches takes one trial or a (B,) batch, got batch {batch}")
+    B = batch[0] if batch else 1
+    with torch.no_grad():
+        try:
+            out = _plan(result, int(k), 0 if seed is None else int(seed), cfg, B)
+        except PlanningError:  # once more with four times the proposals
+            big = replace(cfg, proposals=4 * cfg.proposals)
+            out = _plan(result, int(k), 1 + (0 if seed is None else int(seed)), big, B)
+            for c in out:
+                c.info["retried"] = True
+    dt = time.perf_counter() - t0
+    for c in out:
+        c.info["plan_s"] = dt / B
+        c.info["plan_call_s"] = dt
+    return out if batch else out[0]
+
+
+def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[TouchCandidates]:
+    f64 = torch.float64
+    ev = result.events[-1]
+    tool, poker = ev.tool.object, ev.poker.object
+    rig = _rig(
+        cfg.rig,
+        float(torch.as_tensor(ev.tool.gripper_width).reshape(-1)[0]),
+        float(torch.as_tensor(ev.poker.gripper_width).reshape(-1)[0]),
+    )
+    arm_t, arm_p = rig["arms"]["tool"], rig["arms"]["poker"]
+    gen = torch.Generator().manual_seed(seed)
+    stats: dict[str, int] = {}
+
+    def bt(x: torch.Tensor, tail: int) -> torch.Tensor:  # (B, ...) view of a (*batch, ...)
+        return x.to(f64).reshape(B, *x.shape[x.dim() - tail :])
+
+    T_w_te = bt(ev.tool.T_world_ee, 2)  # (B, 4, 4)
+    q_tool = bt(ev.tool.q, 1)
+    q_pk = bt(ev.poker.q, 1)
+    est = result.estimate()
+    T_to_m = bt(est["tool"], 2)  # (B, 4, 4) belief mean, tool E -> object
+    T_po_m = bt(est["poker"], 2)
+    T_to_n = bt(result.poses["tool"].T_ee_obj, 3)  # (B, n, 4, 4) kept pairs
+    T_po_n = bt(result.poses["poker"].T_ee_obj, 3)
+    w_n = bt(result.poses["tool"].weights, 1)
+    w_n = w_n / w_n.sum(-1, keepdim=True)
+    M = cfg.proposals
+
+    # ---- 1. proposals -------------------------------------------------------------------
+    pts = tool.surface_points.to(f64)
+    nrm = tool.surface_normals.to(f64)
+    e_dist = edge_distance(tool, cfg.edge_angle).to(f64)
+    y_obj = T_to_m[:, :3, :3].transpose(-1, -2) @ torch.tensor([0.0, 1.0, 0.0], dtype=f64)
+    rim = (nrm[None] @ y_obj[..., None])[..., 0].abs() <= math.sin(cfg.rim_angle)  # (B, N)
+    interior = (e_dist >= cfg.edge_margin + 1e-3)[None].expand_as(rim)
+    # the holding hand's hardware: targets (belief mean) clear of it by the margin
+    tgt_all_e = geo.transform_points(T_to_m, pts)  # (B, N, 3) tool E
+    free = arm_t.hand_sdf(tgt_all_e) > cfg.keepout_margin
+    # and facing the poking arm (a face turned away cannot be approached from its side)
+    n_all_w = geo.transform_vectors(T_w_te @ T_to_m, nrm[None].expand(B, -1, -1))
+    to_sh = _unit(rig["shoulder"]["poker"] - geo.transform_points(T_w_te @ T_to_m, pts))
+    free &= (n_all_w * to_sh).sum(-1) >= math.cos(cfg.approach_cone)
+    w_rim = (rim & interior & free).to(f64)
+    w_any = (interior & free).to(f64) + 1e-3 * free.to(f64)
+    if not bool((w_any.sum(-1) > 0).all()):
+        raise PlanningError("plan_touches: a trial has no tool surface point clear of the hand")
+    use_rim = (torch.rand(B, M, generator=gen, dtype=f64) < cfg.rim_share) & (
+        w_rim.sum(-1, keepdim=True) > 0
+    )
+    i_rim = torch.multinomial(w_rim + (w_rim.sum(-1, keepdim=True) == 0), M, True, generator=gen)
+    i_any = torch.multinomial(w_any, M, True, generator=gen)
+    it = torch.where(use_rim, i_rim, i_any)  # (B, M) tool surface samples
+    tgt_o = pts[it]  # object frame
+    nrm_o = nrm[it]
+    T_w_to = T_w_te @ T_to_m  # (B, 4, 4)
+    tgt_w = geo.transform_points(T_w_to, tgt_o)
+    n_w = _unit((T_w_to[:, None, :3, :3] @ nrm_o[..., None])[..., 0])
+    shaft = torch.rand(B, M, generator=gen, dtype=f64) < cfg.shaft_fraction
+    tilt = (
+        torch.where(shaft, cfg.shaft_tilt, cfg.tip_tilt)
+        * torch.rand(B, M, generator=gen, dtype=f64).sqrt()
+    )
+    ax = torch.randn(B, M, 3, generator=gen, dtype=f64)
+    ax = _unit(ax - (ax * n_w).sum(-1, keepdim=True) * n_w)
+    d_w = _unit((axis_angle(ax * tilt[..., None]) @ (-n_w)[..., None])[..., 0])
+    spin = 2 * math.pi * torch.rand(B, M, generator=gen, dtype=f64)
+    psi = 2 * math.pi * torch.rand(B, M, generator=gen, dtype=f64)
+    lo, hi = cfg.shaft_offset
+    off = torch.where(shaft, lo + (hi - lo) * torch.rand(B, M, generator=gen, dtype=f64), 0.0)
+    pg = _poker_geometry(poker)
+    a_po, u0 = pg["axis"], pg["u0"]
+    Rd = geo.rotation_from_z(d_w)
+    rod = torch.cos(spin)[..., None] * Rd[..., 0] + torch.sin(spin)[..., None] * Rd[..., 1]
+    # the poker's object frame in the world: its axis along d (tip, rolled by psi about it) or
+    # along the rod (shaft, the side u0 leading along d, towards the tool)
+    F_po = _frame(a_po.expand(B, M, 3), u0.expand(B, M, 3))  # (B, M, 3, 3) object -> frame
+    R_tip = _frame(d_w, rod)
+    R_shaft = _frame(rod, d_w)  # x (the leading side) along d
+    R_frame = torch.where(shaft[..., None, None], R_shaft, R_tip)
+    roll = torch.where(shaft, torch.zeros_like(psi), psi)
+    R_roll = axis_angle(torch.stack((0 * roll, 0 * roll, roll), -1))
+    R_po = R_frame @ R_roll @ F_po.transpose(-1, -2)  # world <- poker object
+    r_sh = torch.where(shaft, _shaft_radius(pg, off), torch.zeros_like(off))
+    aim = pg["apex"] - off[..., None] * a_po + (r_sh[..., None] * u0)  # object frame
+    axis_w = torch.where(shaft[..., None], rod, d_w)
+    T_w_po = geo.make_transform(R_po, tgt_w - (R_po @ aim[..., None])[..., 0])
+    T_w_pe0 = T_w_po @ geo.invert(T_po_m)[:, None]  # hand pose at the target (B, M, 4, 4)
+
+    def shift(T: torch.Tensor, d: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        out = T.clone()
+        out[..., :3, 3] = out[..., :3, 3] + s[..., None] * d
+        return out
+
+    # ---- 2. cheap checks ------------------------------------------------------------------
+    z = T_w_pe0[..., :3, 2]
+    u = _unit(T_w_pe0[..., :3, 3] - rig["shoulder"]["poker"])
+    ok = (z * u).sum(-1) >= math.cos(cfg.approach_cone)
+    stats["proposals"] = B * M
+    stats["rejected_approach"] = int((~ok).sum())
+    pk_sub = poker.surface_points.to(f64)[::6]
+    tl_sub = tool.surface_points.to(f64)[::4]
+    T_te_w = geo.invert(T_w_te)[:, None]
+    clear = torch.ones_like(ok)
+    for s in (-cfg.standoff_max, 0.0, cfg.travel_max):
+        T_pe = shift(T_w_pe0, d_w, torch.full_like(tilt, s))
+        x_te = geo.transform_points(T_te_w @ T_pe @ T_po_m[:, None], pk_sub)  # (B, M, S, 3)
+        clear &= (arm_t.hand_sdf(x_te) > cfg.keepout_margin).all(-1)
+        x_pe = geo.transform_points(geo.invert(T_pe) @ T_w_to[:, None], tl_sub)
+        clear &= (arm_p.hand_sdf(x_pe) > cfg.keepout_margin).all(-1)
+    stats["rejected_keepout_mean"] = int((ok & ~clear).sum())
+    ok &= clear
+
+    # ---- 3. preliminary score, shortlist -----------------------------------------------------
+    prev_c, prev_R, prev_ok = _earlier(result, B, T_to_m, T_po_m, poker, tool)
+    spread_c = _min_dist(tgt_o, prev_c, prev_ok)  # (B, M) m, inf if none
+    R_hand = T_w_pe0[..., :3, :3]
+    ang = _rot_angle(R_hand[:, :, None], prev_R[:, None]).amin(-1)  # every earlier touch
+    rim_p = torch.gather(rim, 1, it).to(f64)
+    edge_p = e_dist[it]
+    score0 = (
+        1.0 * rim_p
+        + (edge_p / 0.004).clamp(max=1.0)
+        + (spread_c / 0.03).clamp(max=1.0)
+        + (ang / math.radians(45.0)).clamp(max=1.0)
+        + 0.3 * torch.rand(B, M, generator=gen, dtype=f64)
+    )
+    score0 = torch.where(ok, score0, torch.full_like(score0, -math.inf))
+    S = min(M, cfg.shortlist * K)
+    top = score0.topk(S, dim=-1).indices  # (B, S)
+    alive = torch.gather(ok, 1, top)
+
+    def pick(x: torch.Tensor) -> torch.Tensor:
+        idx = top.reshape(B, S, *([1] * (x.dim() - 2))).expand(B, S, *x.shape[2:])
+        return torch.gather(x, 1, idx)
+
+    d_w, T_w_pe0, tgt_o, tgt_w, nrm_o = map(pick, (d_w, T_w_pe0, tgt_o, tgt_w, nrm_o))
+    shaft, off, aim, axis_w = map(pick, (shaft, off, aim, axis_w))
+    score0, spread_c = pick(score0), pick(spread_c)
+
+    # ---- 4. the belief's prediction on a long stroke --------------------------------------
+    Pl = 2 + int(math.ceil((cfg.standoff_max + cfg.travel_max) / 0.004))
+    sl = torch.linspace(-cfg.standoff_max, cfg.travel_max, Pl, dtype=f64)
+    long = T_w_pe0[:, :, None].expand(B, S, Pl, 4, 4).clone()
+    long[..., :3, 3] = long[..., :3, 3] + sl[:, None] * d_w[:, :, None]
+    f32 = torch.float32
+    npk, ntl = cfg.predict_points
+    from .active import _reverse_margin, _subset
+
+    # the prediction's poses: the kept pairs, draws of a widened belief about the mean (the
+    # kept pairs can be far narrower than the error, above all after one touch), the mean
+    W = cfg.wide_draws
+    xzt_m = {k_: v.to(f64).reshape(B, 3) for k_, v in result.estimate_xzt().items()}
+    sd = {k_: v.to(f64).reshape(B, 3) for k_, v in posterior_spread(result).items()}
+    post = getattr(result, "posterior", None)
+    has_post = (
+        torch.zeros(B, dtype=torch.bool) if post is None else post["used"].to(torch.bool).reshape(B)
+    )
+    fl_p = torch.tensor([cfg.wide_floor[0]] * 2 + [cfg.wide_floor[1]], dtype=f64)
+    fl_f = torch.tensor([cfg.filter_floor[0]] * 2 + [cfg.filter_floor[1]], dtype=f64)
+    floor = torch.where(has_post[:, None], fl_p, fl_f)  # (B, 3)
+    wide = {}
+    for k_ in ("poker", "tool"):  # two objects, not a loop over proposals
+        z_ = torch.randn(B, W, 3, generator=gen, dtype=f64)
+        xw = xzt_m[k_][:, None] + torch.maximum(cfg.wide_scale * sd[k_], floor)[:, None] * z_
+        xw = torch.cat((xw, xzt_m[k_][:, None]), 1)  # the mean last
+        wide[k_] = geo.se2_to_matrix(xw) @ result.nominal[k_].to(f64)
+    T_po_x = torch.cat((T_po_n, wide["poker"]), 1)  # (B, n + W + 1, 4, 4)
+    T_to_x = torch.cat((T_to_n, wide["tool"]), 1)
+    w_x = torch.cat(
+        (
+            (1 - cfg.wide_share) * w_n,
+            torch.full((B, W), cfg.wide_share / max(W, 1), dtype=f64),
+            torch.zeros(B, 1, dtype=f64),
+        ),
+        1,
+    )
+    if W == 0:
+        w_x = torch.cat((w_n, torch.zeros(B, 1, dtype=f64)), 1)
+    nx = T_po_x.shape[1]
+    sc = stroke_contact(
+        poker,
+        tool,
+        long[:, :, None].to(f32),  # (B, S, 1, Pl, 4, 4)
+        T_po_x[:, None].to(f32),  # (B, 1, nx, 4, 4)
+        T_w_te[:, None, None].to(f32),
+        T_to_x[:, None].to(f32),
+        substeps=1,
+        n_bisect=5,
+        poker_points=_subset(poker.surface_points, npk, f32),
+        tool_points=_subset(tool.surface_points, ntl, f32),
+        indexed_detail=True,
+        reverse_margin=_reverse_margin(poker, tool, npk),
+    )
+    hit_x = sc.hit  # (B, S, nx)
+    ct_x = sc.contact_tool.to(f64)
+    # the mean's first contact is the intended one (on the target, within target_tol)
+    intended = hit_x[..., -1] & ((ct_x[..., -1, :] - tgt_o).norm(dim=-1) <= cfg.target_tol)
+    hit = hit_x[..., :-1]
+    dist = -cfg.standoff_max + sc.s[..., :-1].to(f64) / (Pl - 1) * (
+        cfg.standoff_max + cfg.travel_max
+    )
+    at_start = hit & (sc.s[..., :-1] <= 0)
+    w_p = w_x[:, None, :-1]
+    p_hit = (w_p * hit.to(f64)).sum(-1)
+    inf = torch.full_like(dist, math.inf)
+    d_first = torch.where(hit, dist, inf).amin(-1)
+    d_last = torch.where(hit, dist, -inf).amax(-1)
+    standoff = torch.maximum(
+        torch.full_like(d_first, cfg.standoff_min), -d_first + cfg.travel_margin
+    ).clamp(max=cfg.standoff_max)
+    travel = (d_last + cfg.travel_margin).clamp(min=cfg.travel_margin, max=cfg.travel_max)
+    travel = torch.where(p_hit > 0, travel, torch.full_like(travel, cfg.travel_max))
+    # predicted contacts on the target's face, clear of its edges, under every pair
+    ct = ct_x[..., :-1, :]  # (B, S, nx - 1, 3) tool object frame of pose i
+    nt = _unit(
+        (
+            sc.normal[..., :-1, :].to(f64)[..., None, :]
+            @ T_w_te[:, None, None, :3, :3]
+            @ T_to_x[:, None, :-1, :3, :3]
+        )[..., 0, :]
+    )  # object frame
+    j = torch.cdist(ct.reshape(B, -1, 3), pts[None].expand(B, -1, -1)).argmin(-1)
+    e_pred = e_dist[j].reshape(B, S, nx - 1)
+    same = (nt * nrm_o[:, :, None]).sum(-1) >= math.cos(cfg.edge_angle)
+    face_ok = hit & same & (e_pred >= cfg.edge_margin)
+    face = (w_p * face_ok.to(f64)).sum(-1) / p_hit.clamp_min(1e-12)
+    edge_share = (w_p * (hit & ~face_ok).to(f64)).sum(-1)
+    score = score0 + 3.0 * p_hit + 2.0 * face - 3.0 * edge_share
+    alive &= ~at_start.any(-1) & (p_hit > 0) & intended
+    stats["rejected_prediction"] = int((torch.gather(ok, 1, top) & ~alive).sum())
+
+    # ---- 5. realisation: paths, IK, keep-out under every pair, collisions ---------------------
+    P = cfg.path_poses
+    uu = torch.linspace(0.0, 1.0, P, dtype=f64)
+    s_path = -standoff[..., None] + uu * (standoff + travel)[..., None]  # (B, S, P)
+    path = T_w_pe0[:, :, None].expand(B, S, P, 4, 4).clone()
+    path[..., :3, 3] = path[..., :3, 3] + s_path[..., None] * d_w[:, :, None]
+    s_target = (P - 1) * standoff / (standoff + travel)
+    robot = arm_p.robot
+    T_b = geo.invert(arm_p.T_wb) @ path  # base frame
+    j0 = s_target.round().long().clamp(0, P - 1)
+    T_t = torch.gather(T_b, 2, j0[..., None, None, None].expand(B, S, 1, 4, 4))[:, :, 0]
+    starts = torch.stack((q_pk, arm_p.q_home.expand(B, 7)), 1)  # (B, 2, 7)
+    q0, c0 = robot.inverse_kinematics(
+        T_t[:, :, None].expand(B, S, 2, 4, 4).reshape(-1, 4, 4),
+        q0=starts[:, None].expand(B, S, 2, 7).reshape(-1, 7),
+        n_restarts=0,
+        tol=1e-6,
+        max_iter=cfg.ik_iters,
+    )
+    lo_q = robot.lower.to(f64) + cfg.limit_margin
+    hi_q = robot.upper.to(f64) - cfg.limit_margin
+    q0 = q0.reshape(B, S, 2, 7)
+    c0 = c0.reshape(B, S, 2) & ((q0 > lo_q) & (q0 < hi_q)).all(-1)
+    dq = (q0 - q_pk[:, None, None]).norm(dim=-1)
+    best = torch.where(c0, dq, torch.full_like(dq, math.inf)).argmin(-1)
+    q0 = torch.gather(q0, 2, best[..., None, None].expand(B, S, 1, 7))[:, :, 0]
+    ok_ik = c0.any(-1)
+    qp, cp = robot.inverse_kinematics(
+        T_b.reshape(-1, 4, 4),
+        q0=q0[:, :, None].expand(B, S, P, 7).reshape(-1, 7),
+        n_restarts=0,
+        tol=1e-7,
+        max_iter=cfg.ik_iters,
+    )
+    qp = qp.reshape(B, S, P, 7).to(f64)
+    ok_ik &= cp.reshape(B, S, P).all(-1) & ((qp > lo_q) & (qp < hi_q)).all(-1).all(-1)
+    ok_ik &= (qp[:, :, 1:] - qp[:, :, :-1]).abs().amax((-1, -2)) <= cfg.max_joint_step
+    stats["rejected_ik"] = int((alive & ~ok_ik).sum())
+    alive &= ok_ik
+    # the poker under every kept pair clear of the holding hand's hardware, and the tool of
+    # the poking hand's, at the stroke's start, target and end
+    js = torch.stack((torch.zeros_like(j0), j0, torch.full_like(j0, P - 1)), -1)  # (B, S, 3)
+    T_c = torch.gather(path, 2, js[..., None, None].expand(B, S, 3, 4, 4))  # (B, S, 3, 4, 4)
+    pk_in = T_te_w[:, :, None, None] @ T_c[:, :, :, None] @ T_po_n[:, None, None]
+    x_te = geo.transform_points(pk_in, pk_sub)  # (B, S, 3, n, Np, 3)
+    clear = (arm_t.hand_sdf(x_te) > cfg.keepout_margin).flatten(2).all(-1)
+    tl_in = geo.invert(T_c)[:, :, :, None] @ T_w_te[:, None, None, None] @ T_to_n[:, None, None]
+    x_pe = geo.transform_points(tl_in, tl_sub)
+    clear &= (arm_p.hand_sdf(x_pe) > cfg.keepout_margin).flatten(2).all(-1)
+    stats["rejected_keepout_belief"] = int((alive & ~clear).sum())
+    alive &= clear
+    # whole arms at the three poses (the mean's objects): arm-arm, object-arm, table
+    qc = torch.gather(qp, 2, js[..., None].expand(B, S, 3, 7)).reshape(-1, 7)
+    A_p = arm_p.place(qc)
+    A_t = arm_t.place(q_tool)  # (B, ...): the holding arm does not move
+    A_t = {k_: v.repeat_interleave(S * 3, 0) for k_, v in A_t.items()}
+    clr = cfg.arm_clearance
+    bad = (
+        (
+            _segment_segment(A_p["a"], A_p["b"], A_t["a"], A_t["b"])
+            < arm_p.seg_r[:, None] + arm_t.seg_r + clr
+        )
+        .flatten(1)
+        .any(-1)
+    )
+    bad |= (_point_segment(A_p["box"], A_t["a"], A_t["b"]) < arm_t.seg_r + clr).flatten(1).any(-1)
+    bad |= (_point_segment(A_t["box"], A_p["a"], A_p["b"]) < arm_p.seg_r + clr).flatten(1).any(-1)
+    pk_w = geo.transform_points(
+        (T_c.reshape(-1, 4, 4) @ T_po_m.repeat_interleave(S * 3, 0)),
+        poker.surface_points.to(f64)[::3],
+    )
+    tl_w = geo.transform_points(T_w_to, tool.surface_points.to(f64)[::3])  # (B, N, 3)
+    tl_w = tl_w.repeat_interleave(S * 3, 0)
+    bad |= (_point_segment(pk_w, A_t["a"], A_t["b"]) < arm_t.seg_r).flatten(1).any(-1)
+    bad |= (arm_t.box_sdf(pk_w, A_t) < 0).any(-1)
+    bad |= (_point_segment(tl_w, A_p["a"], A_p["b"]) < arm_p.seg_r).flatten(1).any(-1)
+    bad |= (arm_p.box_sdf(tl_w, A_p) < 0).any(-1)
+    top_z = rig["table_top"]
+    if top_z is not None:
+        for A, arm in ((A_p, arm_p), (A_t, arm_t)):
+            z = torch.minimum(A["a"][..., 2], A["b"][..., 2]) - arm.seg_r
+            bad |= z[:, arm.seg_up].amin(-1) < top_z + clr
+            if A["box"].shape[1]:
+                bad |= A["box"][..., 2].amin(-1) < top_z + clr
+        bad |= (pk_w[..., 2].amin(-1) < top_z) | (tl_w[..., 2].amin(-1) < top_z)
+    bad = bad.reshape(B, S, 3).any(-1)
+    stats["rejected_collision"] = int((alive & bad).sum())
+    alive &= ~bad
+
+    # ---- 6. choose k: greedy by score, spread over the tool ---------------------------------
+    n_ok = alive.sum(-1)
+    if bool((n_ok == 0).any()):
+        b = int(torch.nonzero(n_ok == 0)[0, 0])
+        raise PlanningError(
+            f"plan_touches: no realisable poke for trial {b} among {S} shortlisted of {M} "
+            f"proposals; rejections: {stats}"
+        )
+    sc_live = torch.where(alive, score, torch.full_like(score, -math.inf))
+    d2 = torch.cdist(tgt_o, tgt_o) ** 2  # (B, S, S)
+    chosen = torch.zeros(B, K, dtype=torch.long)
+    cur = sc_live.clone()
+    ar = torch.arange(B)
+    for m in range(K):  # K picks of vectorised ops (not a loop over proposals)
+        c = cur.argmax(-1)
+        chosen[:, m] = c
+        cur = cur - 1.5 * torch.exp(-d2[ar, c] / (2 * cfg.spread**2))
+        cur[ar, c] = -math.inf
+        # a trial out of live candidates starts over from its best (repeats, reported)
+        out_of = ~torch.isfinite(cur.amax(-1))
+        cur = torch.where(out_of[:, None], sc_live, cur)
+    repeated = (K - n_ok).clamp_min(0)
+    stats["realisable"] = int(n_ok.sum())
+
+    def sel(x: torch.Tensor) -> torch.Tensor:
+        idx = chosen.reshape(B, K, *([1] * (x.dim() - 2))).expand(B, K, *x.shape[2:])
+        return torch.gather(x, 1, idx)
+
+    R_te = T_w_te[:, None, :3, :3].transpose(-1, -2)
+    tgt_e = geo.transform_points(T_to_m, tgt_o)  # (B, S, 3) tool E (mean)
+    fields_b = {
+        "shaft_offset": sel(off),
+        "target_ee": sel(tgt_e),
+        "direction_ee": sel((R_te @ d_w[..., None])[..., 0]),
+        "axis_ee": sel((R_te @ axis_w[..., None])[..., 0]),
+        "aim_poker": sel(aim),
+        "T_world_ee_path": sel(path),
+        "q_path": sel(qp),
+        "s_target": sel(s_target),
+        "standoff": sel(standoff),
+        "travel": sel(travel),
+        "p_hit": sel(p_hit),
+        "score": sel(score),
+    }
+    shaft_k = sel(shaft)
+    out = []
+    for b in range(B):  # packing per trial (views), after all the work
+        info = dict(stats)
+        info["repeated"] = int(repeated[b])
+        out.append(
+            TouchCandidates(
+                part=tuple("shaft" if s else "tip" for s in shaft_k[b].tolist()),
+                T_world_ee_tool=T_w_te[b],
+                q_tool=q_tool[b],
+                info=info,
+                **{k_: v[b] for k_, v in fields_b.items()},
+            )
+        )
+    return out
+
+
+def _earlier(result, B, T_to_m, T_po_m, poker, tool):
+    """The earlier touches under the belief mean: each hit's contact point on the tool
+    (object frame; the poker's contact-region sample nearest the tool at the stop) and every
+    touch's poking-hand rotation (world). Returns ``(c (B, E, 3), R (B, E, 3, 3), hit (B, E))``
+    (misses have ``hit`` False; their rotations still count as tried orientations)."""
+    f64 = torch.float64
+    T_st = torch.stack([e.poker.T_world_ee.to(f64).reshape(B, 4, 4) for e in result.events], 1)
+    T_te = torch.stack([e.tool.T_world_ee.to(f64).reshape(B, 4, 4) for e in result.events], 1)
+    miss = torch.stack(
+        [torch.as_tensor(e.miss).reshape(-1).expand(B) for e in result.events], 1
+    ).to(torch.bool)
+    reg = poker.surface_points.to(f64)[poker.contact_region.to(torch.bool)]
+    T_to_po = geo.invert(T_te @ T_to_m[:, None]) @ T_st @ T_po_m[:, None]  # (B, E, 4, 4)
+    x = geo.transform_points(T_to_po, reg)  # (B, E, R, 3) tool object frame
+    d, g = tool.sdf(x.to(tool.surface_points.dtype), compute_grad=True)
+    i = d.argmin(-1)
+    xi = torch.gather(x, 2, i[..., None, None].expand(B, x.shape[1], 1, 3))[:, :, 0]
+    di = torch.gather(d.to(f64), 2, i[..., None])[..., 0]
+    gi = _unit(torch.gather(g.to(f64), 2, i[..., None, None].expand(B, x.shape[1], 1, 3))[:, :, 0])
+    c = xi - di[..., None] * gi
+    return c, T_st[..., :3, :3], ~miss
+
+
+def _min_dist(p: torch.Tensor, c: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+    """``(B, M)`` distance of points ``p (B, M, 3)`` to the nearest of ``c (B, E, 3)`` where
+    ``ok (B, E)``; inf where none."""
+    d = torch.cdist(p, c)
+    return torch.where(ok[:, None], d, torch.full_like(d, math.inf)).amin(-1)
