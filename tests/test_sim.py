@@ -21,7 +21,7 @@ from scope_torch.events import (
 )
 from scope_torch.grasp import finger_penetration, grasp_valid
 from scope_torch.sim._common import load_rig_cached, rig_arms
-from scope_torch.sim.dual_arm import wrench_map
+from scope_torch.sim.measure import wrench_map
 
 N_EVENTS = 10
 N_POKE = 6

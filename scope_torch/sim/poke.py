@@ -45,8 +45,9 @@ from ._common import (
     uniform,
 )
 from .collision import ArmGeometry, single_arm_report
-from .dual_arm import _jsonable, franka_measurement, make_config, summarize_stats
+from .dual_arm import make_config, summarize_stats
 from .gripper import _KINDS, keepout_from_robot, points_in_primitives
+from .measure import franka_measurement, jsonable
 from .placement import (
     draw_stratified,
     friction_cone_force,
@@ -416,8 +417,8 @@ def _run(n, obj, seed, noise, config, options, first=0) -> list[PokeEvent]:
         events = [_build(ctx, pl) for pl in plans]
     meta = {
         "seed": seed,
-        "config": _jsonable(asdict(cfg) | {"poker": ctx.poker.name}),
-        "noise": _jsonable(asdict(noise)),
+        "config": jsonable(asdict(cfg) | {"poker": ctx.poker.name}),
+        "noise": jsonable(asdict(noise)),
     }
     for e in events:
         e.info.update(meta)

@@ -39,13 +39,11 @@ from .collision import (
     point_groups,
     single_arm_report,
 )
-from .dual_arm import (
-    DualArmConfig,
-    _Context,
-    _detected,
-    measure_touch,
-)
+from .dual_arm import DualArmConfig
 from .gripper import FINGER_HALF_X
+from .measure import RigContext as _Context
+from .measure import force_detected as _detected
+from .measure import measure_touch
 from .placement import draw_stratified, normal_strata, reachable_contact_points, sample_in_hand_pose
 from .touch import interpolate_path, push_direction, stroke_contact
 
