@@ -47,7 +47,7 @@ from .measure import measure_touch
 from .placement import draw_stratified, normal_strata, reachable_contact_points, sample_in_hand_pose
 from .touch import interpolate_path, push_direction, stroke_contact
 
-__all__ = ["TouchRig", "TouchRigConfig", "TouchCandidates", "RigTruth"]
+__all__ = ["TouchRig", "TouchRigConfig", "TouchCandidates", "RigTruth", "build_touch_rigs"]
 
 
 @dataclass(frozen=True)
@@ -749,3 +749,29 @@ class TouchRig:
             "gripper_overlap": bool(hw.any()),
         }
         return ContactEvent(m_poker, m_tool, truth, info, miss=not detected)
+
+
+def build_touch_rigs(
+    seeds: Any,
+    tool: Any = "wrench",
+    poker: Any = "poker",
+    *,
+    quiet: bool = False,
+    desc: str = "building touch rigs",
+    **kwargs: Any,
+) -> list[TouchRig]:
+    """``[TouchRig(tool, poker, seed=s, **kwargs) for s in seeds]``, reporting progress on
+    stderr (:func:`scope_torch.progress.progress`: a bar on a terminal, plain lines elsewhere;
+    nothing with ``quiet``). ``kwargs`` go to every rig (``truth_seed`` is refused: one value
+    for every rig would give them all the same hidden grasps)."""
+    from ..progress import progress
+
+    if "truth_seed" in kwargs:
+        raise TypeError(
+            "build_touch_rigs: truth_seed would be shared by every rig; build them one by one"
+        )
+    seeds = [int(s) for s in seeds]
+    return [
+        TouchRig(tool=tool, poker=poker, seed=s, **kwargs)
+        for s in progress(seeds, desc=desc, quiet=quiet)
+    ]
