@@ -249,11 +249,14 @@ def run_chunks(
 _TOTALS = ("elapsed_s",)
 
 
-def merge_generic(parts: list[tuple[int, Any]]) -> Any:
+def merge_generic(parts: list[tuple[int, Any]], lengths: bool = True) -> Any:
     """Merge the results of chunks given as ``[(trials, result)]`` into one run's:
 
-    - ``"trials"``: summed; keys named ``per_trial`` or ending in ``_trials``: the chunks'
-      lists concatenated (per-trial values);
+    - ``"trials"``: summed; keys named ``per_trial`` or ending in ``_trials``, and (outside
+      ``options``) lists of numbers as long as each chunk's trials: the chunks' lists
+      concatenated (per-trial values);
+    - keys with ``median`` in their name: None (a median over all trials does not follow from
+      the chunks' medians; the per-trial values are there);
     - a float ``x`` with a sibling ``x_sem`` (standard error of a mean over trials): the pooled
       mean and standard error (:func:`pool`); ``elapsed_s``: summed; other floats: means over
       trials (means, shares, per-trial times), weighted by the chunks' trials;
@@ -269,8 +272,10 @@ def merge_generic(parts: list[tuple[int, Any]]) -> Any:
             xs = [v.get(key) for v in vals]
             if key == "trials" and all(isinstance(t, int) for t in xs):
                 out[key] = sum(xs)
-            elif key == "per_trial" or key.endswith("_trials"):
+            elif key == "per_trial" or key.endswith("_trials") or (lengths and _per_trial(xs, ws)):
                 out[key] = [y for v in xs for y in (v or [])]
+            elif "median" in key and isinstance(x, (int, float, type(None))):
+                out[key] = None
             elif key.endswith("_sem") and key[:-4] in v0:
                 continue  # pooled with its mean below
             elif f"{key}_sem" in v0 and isinstance(x, float):
@@ -280,13 +285,24 @@ def merge_generic(parts: list[tuple[int, Any]]) -> Any:
                 )
                 out[key], out[f"{key}_sem"] = m, s / math.sqrt(sum(ws))
             else:
-                out[key] = merge_generic(list(zip(ws, xs, strict=True)))
+                sub = lengths and key != "options"
+                out[key] = merge_generic(list(zip(ws, xs, strict=True)), sub)
         return out
     if isinstance(v0, list) and all(isinstance(v, list) and len(v) == len(v0) for v in vals):
-        return [merge_generic([(w, v[i]) for w, v in parts]) for i in range(len(v0))]
+        return [merge_generic([(w, v[i]) for w, v in parts], lengths) for i in range(len(v0))]
     if isinstance(v0, float) and all(isinstance(v, (int, float)) for v in vals):
         return sum(w * float(v) for w, v in parts) / sum(ws)
     return v0
+
+
+def _per_trial(xs: list[Any], ws: list[int]) -> bool:
+    """Lists of numbers (or None), each as long as its chunk's trials."""
+    return all(
+        isinstance(v, list)
+        and len(v) == w
+        and all(y is None or (isinstance(y, (int, float)) and not isinstance(y, bool)) for y in v)
+        for v, w in zip(xs, ws, strict=True)
+    )
 
 
 def _first_param(run: Callable[..., Any]) -> bool:

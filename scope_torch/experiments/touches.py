@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -63,15 +64,15 @@ from ..metrics import pose_errors
 from ..planning import edge_distance, plan_touches, posterior_spread, touch_done
 from ..pose_search import PoseSearchConfig
 from ..scope import Scope, ScopeConfig
+from .cluster import check_chunkable
 from .common import (
     add_common,
     add_objects,
+    command,
     formatter,
     log,
     options,
     positive_int,
-    set_threads,
-    write_json,
 )
 
 __all__ = [
@@ -539,12 +540,12 @@ def _cmd(args: argparse.Namespace) -> int:
         config = ScopeConfig(search=None)
     elif args.chain_steps is not None:
         config = ScopeConfig(search=PoseSearchConfig(chain_steps=args.chain_steps))
-    set_threads(args.threads)
-    res = run(
-        args.trials,
-        args.touches,
-        policies,
-        args.seed,
+    check_chunkable(args, plot=args.plot)  # --ray / --chunk: .cluster, merged there
+    kw = dict(
+        trials=args.trials,
+        touches=args.touches,
+        policies=policies,
+        seed=args.seed,
         tool=args.tool,
         poker=args.poker,
         candidates=args.candidates,
@@ -555,6 +556,4 @@ def _cmd(args: argparse.Namespace) -> int:
         stop_sd=stop_sd,
         reseed=args.reseed,
     )
-    print(format(res))
-    write_json(args.json, res)
-    return 0
+    return command(args, sys.modules[__name__], kw)
