@@ -28,7 +28,12 @@ def _fmt_xzt(v: torch.Tensor) -> str:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from .. import viz  # matplotlib: imported when the figures are drawn
+    # the first line before any work (the rig, the kernels' load, the object models)
+    print(
+        f"SCOPE demo: {args.touches} touches, tool={args.tool}, poker={args.poker}, "
+        f"seed={args.seed}; building the touch rig ...",
+        flush=True,
+    )
     from ..active import select_touch
 
     out = Path(args.out)
@@ -40,10 +45,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     scope = Scope(cfg)
     gen = torch.Generator().manual_seed(args.seed)
     print(
-        f"SCOPE demo: {args.touches} touches, tool={args.tool}, poker={args.poker}, "
-        f"seed={args.seed}; N_clp {cfg.n_clp}, N_opp {cfg.n_opp}, N_cs {cfg.n_cs}, "
-        f"N_os {cfg.n_os} per touch; {len(rig.candidates)} candidate pokes (rig built in "
-        f"{t_sim:.1f} s)"
+        f"  {len(rig.candidates)} candidate pokes (rig built in {t_sim:.1f} s); N_clp "
+        f"{cfg.n_clp}, N_opp {cfg.n_opp}, N_cs {cfg.n_cs}, N_os {cfg.n_os} per touch",
+        flush=True,
     )
     for k in ("poker", "tool"):
         true = matrix_to_se2(
@@ -80,8 +84,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             print(f"  contact point error {c_err:.1f} mm")
         print(
             f"  E_agg {float(err['e_agg']):.2f} (paper, one touch, real robot: 3.20); SCOPE "
-            f"{t_run:.2f} s over {len(result.events)} touch(es)"
+            f"{t_run:.2f} s over {len(result.events)} touch(es)",
+            flush=True,
         )
+    print("  drawing the figures ...", flush=True)
+    from .. import viz  # matplotlib: imported when the figures are drawn
+
     p1 = viz.plot_touch_sequence(results, rig.truth.T_ee_obj, chosen, out / "touches.png")
     last = results[-1]
     from ..events import GroundTruth
