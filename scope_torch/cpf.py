@@ -8,7 +8,7 @@ contact frame whose z is ``n``. In the end-effector frame E this is the wrench
 
     QP(r) = min_{alpha >= 0} (w - G E alpha)^T Sigma_m^-1 (w - G E alpha),   G = [R_c; [r]x R_c]
 
-solved exactly and in batch by :func:`scope_torch.nnls.cone_nnls_from_frame`, and its
+solved exactly and in batch by :func:`scope_torch.cone.cone_nnls_from_frame`, and its
 log-likelihood is ``spread * QP / qp_scale`` (the authors' defaults: -0.5 and 10).
 
 Particles live on the object's surface samples (indices into ``obj.surface_points``), so the
@@ -19,7 +19,7 @@ particle's cost is a function of (sample, hypothesis) only: with ``CPFConfig.eva
 (the default "auto" picks it for regions up to ``TABLE_RATIO * n_particles * n_steps``
 samples) every region sample is scored once per hypothesis, in the object frame where its
 wrench basis is a constant (two matrix products per hypothesis and one closed-form cone
-selection, :func:`scope_torch.nnls.cone_nnls_gram`), and the ``n_steps`` filter steps look the
+selection, :func:`scope_torch.cone.cone_nnls_gram`), and the ``n_steps`` filter steps look the
 costs up. ``CPFGrasp.run_many`` runs several objects' filters in lock-step (SCOPE's poker and
 tool), so each step is one set of tensor ops for both.
 
@@ -39,8 +39,8 @@ import torch
 
 from . import fast
 from . import geometry as geo
+from .cone import FrictionCone, cone_nnls_from_frame, cone_nnls_gram
 from .events import ArmMeasurement, check_covariance
-from .nnls import FrictionCone, cone_nnls_from_frame, cone_nnls_gram
 from .particle_filter import ContactParticleFilter
 from .resample import low_variance_resample
 
@@ -272,7 +272,7 @@ class SurfaceSnapper:
 
 
 def shared_cone_edges(mu: float, n_f: int, dtype: torch.dtype, device: Any) -> FrictionCone:
-    """A :class:`~scope_torch.nnls.FrictionCone` of ``mu``, ``N_f`` in ``dtype`` on ``device``:
+    """A :class:`~scope_torch.cone.FrictionCone` of ``mu``, ``N_f`` in ``dtype`` on ``device``:
     the NNLS functions accept it wherever they take edges, and build its constants once. (Kept
     under its old name; estimators hold their own cone, see ``CPFGrasp.cone``.)"""
     return FrictionCone(mu, n_f, dtype=dtype, device=device)
@@ -520,7 +520,7 @@ def _cost_table(
     moves the measurement: with ``A = wrench_adjoint(T_ee_obj)`` the QP's Gram matrices are
     ``M = G_s^T (A^T W A) G_s`` and ``c = G_s^T A^T W w``, so every (hypothesis, sample) pair
     costs two small matrix products and the closed-form cone selection
-    (:func:`~scope_torch.nnls.cone_nnls_gram`).
+    (:func:`~scope_torch.cone.cone_nnls_gram`).
     """
     batch = T.shape[:nb]
     H = math.prod(batch)

@@ -3,7 +3,7 @@ links, located from the residual joint torques ``gamma`` of the momentum observe
 
 Measurement model (the paper's CPF QP): a point contact at surface point ``r`` (outward normal
 ``n``, on the link moved by joints ``1..k``) pushes with a force ``f = R_c E alpha`` from the
-polyhedral friction cone (``E``: :func:`~scope_torch.nnls.friction_cone_edges`, contact frame z
+polyhedral friction cone (``E``: :func:`~scope_torch.cone.friction_cone_edges`, contact frame z
 = ``n``, so the force points into the link), and produces ``tau = J_v(r)^T f`` with ``J_v(r)``
 the point's position Jacobian (columns ``z_j x (r - o_j)`` for ``j <= k``, zero after). The
 particle's cost is
@@ -13,7 +13,7 @@ particle's cost is
 
 with ``Sigma = diag(sigma_tau^2)`` the joint-torque noise. ``G`` is ``(n, 3)``, so
 this is again a projection onto a 3-D cone in the metric ``G^T Sigma^-1 G``: solved exactly and
-in batch by :func:`~scope_torch.nnls.cone_nnls`. ``log p = spread * QP / qp_scale`` (the
+in batch by :func:`~scope_torch.cone.cone_nnls`. ``log p = spread * QP / qp_scale`` (the
 authors' -0.5 and 10), normalised with logsumexp.
 
 Measurements: :meth:`RobotCPF.run` takes one residual vector per trial (one sample, or the
@@ -64,8 +64,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from .cone import cone_nnls, friction_cone_edges
 from .cpf import NoContactError
-from .nnls import cone_nnls, friction_cone_edges
 from .particle_filter import ContactParticleFilter
 from .robot.surfaces import contact_jacobians
 

@@ -612,7 +612,7 @@ def _cone_costs(R: torch.Tensor, p: torch.Tensor, cone: Any, w: torch.Tensor, W:
     full = W.dim() == w.dim() + 1
     if not full and fast.enabled() and R.device.type == "cpu" and not torch.is_grad_enabled():
         return fast.cone_fit(R, p, cone, w, W, check=False)[1]
-    from .nnls import cone_nnls_from_frame
+    from .cone import cone_nnls_from_frame
 
     kind = "full" if full else "diagonal"
     return cone_nnls_from_frame(R, p, cone, w, W, weight_kind=kind, check=False).cost
@@ -681,8 +681,8 @@ def joint_contact(
     Returns ``{"L_J", "gap", "tangency", "qp_tool", "qp_poker"}``, each ``(*B, Np, Nt)``
     (``(*B, N)`` with ``pairwise``).
     """
+    from .cone import FrictionCone
     from .cpf import measurement_weight
-    from .nnls import FrictionCone
 
     dt = T_poker.dtype
     poker, tool = event.poker.object, event.tool.object

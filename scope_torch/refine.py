@@ -16,7 +16,7 @@ the first three below) and two terms of its own (the CPF evidence and the grasp 
   their objects (``p_world = T_world_ee se2(xzt) T_nominal p_obj``, fixed surface samples),
   with particle weights re-computed from their NNLS costs at the moved pose;
 * **force**: force alignment ``L_F`` of the contact forces *re-fitted* at the moved points and
-  normals by the differentiable friction-cone NNLS (:func:`scope_torch.nnls.cone_nnls_from_frame`;
+  normals by the differentiable friction-cone NNLS (:func:`scope_torch.cone.cone_nnls_from_frame`;
   autograd goes through the closed form of the selected active set);
 * **cpf** (optional): the CPF evidence, a soft minimum over each object's particles of the
   whitened NNLS residual ``QP / 2`` (how well the pose explains its arm's wrench at all);
@@ -61,10 +61,10 @@ from typing import Any
 import torch
 
 from . import geometry as geo
+from .cone import cone_nnls_from_frame
 from .cpf import ContactBelief, measurement_weight, shared_cone_edges
 from .grasp import finger_centres, grasp_valid
 from .losses import PAIR_LOSSES, SmoothPairContext, point_clusters
-from .nnls import cone_nnls_from_frame
 from .resample import normalize_log_weights
 
 __all__ = [

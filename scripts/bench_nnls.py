@@ -30,13 +30,13 @@ import time
 
 import torch
 
-from scope_torch.nnls import (
+from scope_torch.cone import (
     cone_nnls,
     cone_nnls_from_frame,
     contact_wrench_basis,
     friction_cone_edges,
-    nnls,
 )
+from scope_torch.nnls import nnls
 
 
 def random_rotations(B: int, g: torch.Generator, dtype) -> torch.Tensor:

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from scope_torch import geometry as geo
+from scope_torch.cone import FrictionCone, friction_cone_edges
 from scope_torch.cpf import (
     CPFConfig,
     CPFGrasp,
@@ -15,7 +16,6 @@ from scope_torch.cpf import (
     surface_tables,
 )
 from scope_torch.events import ArmMeasurement
-from scope_torch.nnls import FrictionCone, friction_cone_edges
 from scope_torch.objects import load_object
 
 D = torch.float64

@@ -1,6 +1,6 @@
 """scope_torch.fast: the fused C++ kernels against the eager path they replace.
 
-* ``cone_fit`` against the certified eager solver ``nnls.cone_nnls_from_frame`` (random
+* ``cone_fit`` against the certified eager solver ``cone.cone_nnls_from_frame`` (random
   CPFGrasp-like problems and constructed problems with a known optimum on each branch of the
   cone: interior, face, edge, apex), float64 and float32, and its input checks;
 * ``cost_table`` against ``cpf._cost_table`` and the exact per-sample fit;
@@ -26,9 +26,9 @@ import torch
 import scope_torch as st
 from scope_torch import fast, sim
 from scope_torch import geometry as geo
+from scope_torch.cone import FrictionCone, cone_nnls_from_frame, contact_wrench_basis
 from scope_torch.cpf import CPFConfig, CPFDraws, CPFGrasp, _cost_table, _lockstep_tables
 from scope_torch.losses import penetrated_area, point_clusters
-from scope_torch.nnls import FrictionCone, cone_nnls_from_frame, contact_wrench_basis
 
 D = torch.float64
 F = torch.float32

@@ -1,4 +1,5 @@
-"""Tests for scope_torch.nnls: the batched general NNLS and the closed-form friction-cone NNLS.
+"""Tests for scope_torch.nnls (the batched general NNLS) and scope_torch.cone (the closed-form
+friction-cone NNLS, checked against it and scipy).
 
 Accuracy is judged against scipy.optimize.nnls on the whitened problem. scipy's *reported*
 residual norm can itself be off on ill-conditioned problems, so the reference cost is scipy's
@@ -30,14 +31,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from torch.autograd import gradcheck
 
-import scope_torch.nnls as NN
-from scope_torch.nnls import (
+import scope_torch.cone as C
+from scope_torch.cone import (
     cone_nnls,
     cone_nnls_from_frame,
     contact_wrench_basis,
     friction_cone_edges,
-    nnls,
 )
+from scope_torch.nnls import nnls
 
 D = torch.float64
 RTOL = 1e-8
@@ -553,17 +554,17 @@ def test_cone_certificate_fallback_repairs_wrong_selection(monkeypatch):
     exact fallback: simulate by forcing the kernel to answer with the apex."""
     g = torch.Generator().manual_seed(32)
     R, p, E, G, w, W = cone_batch(g, 300, False)
-    orig = NN._cone_kernel
+    orig = C._cone_kernel
 
     def apex_kernel(X, K, Eb):
         alpha, ctx = orig(X, K, Eb)
         return torch.zeros_like(alpha), ctx
 
-    monkeypatch.setattr(NN, "_cone_kernel", apex_kernel)
-    monkeypatch.setattr(NN, "_cone_map", lambda ctx, v: torch.zeros(ctx["N"], v.shape[1]).to(v))
+    monkeypatch.setattr(C, "_cone_kernel", apex_kernel)
+    monkeypatch.setattr(C, "_cone_map", lambda ctx, v: torch.zeros(ctx["N"], v.shape[1]).to(v))
     calls = []
-    fb = NN._nnls_fallback
-    monkeypatch.setattr(NN, "_nnls_fallback", lambda *a: calls.append(len(a[0])) or fb(*a))
+    fb = C._nnls_fallback
+    monkeypatch.setattr(C, "_nnls_fallback", lambda *a: calls.append(len(a[0])) or fb(*a))
     res = cone_nnls(G, E, w, W)
     assert calls and calls[0] > 200
     assert check_against_scipy(res.alpha, res.cost, G @ E, w, W).max() < RTOL
@@ -803,7 +804,7 @@ def test_cone_nnls_gram_matches_scipy():
     c = (GW @ w[..., None])[..., 0]
     X = torch.cat((M[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]], c), -1).T.contiguous()
     c0 = (W * w * w).sum(-1)
-    alpha, force, cost = NN.cone_nnls_gram(X, c0, E)
+    alpha, force, cost = C.cone_nnls_gram(X, c0, E)
     assert bool((alpha >= 0).all())
     torch.testing.assert_close(force, E @ alpha)
     _, ref, bn2, _, _ = scipy_reference(G @ E, w, W)
@@ -812,14 +813,14 @@ def test_cone_nnls_gram_matches_scipy():
     exact = cone_nnls_from_frame(R, p, E, w, W)
     torch.testing.assert_close(cost, exact.cost, rtol=1e-6, atol=1e-9 * float(bn2.max()))
     with pytest.raises(ValueError, match="X must be"):
-        NN.cone_nnls_gram(X[:6], c0, E)
+        C.cone_nnls_gram(X[:6], c0, E)
     with pytest.raises(ValueError, match="c0 must be"):
-        NN.cone_nnls_gram(X, c0[:-1], E)
+        C.cone_nnls_gram(X, c0[:-1], E)
     with pytest.raises(ValueError, match="E must be"):
-        NN.cone_nnls_gram(X, c0, E[None])
+        C.cone_nnls_gram(X, c0, E[None])
     # float32 selection, float64 cost of the selected force: the error is second order in
     # the float32 rounding of alpha, ~eps32^2 |W^1/2 w|^2, and never below the optimum
-    _, _, c32 = NN.cone_nnls_gram(X, c0, E, select_dtype=torch.float32)
+    _, _, c32 = C.cone_nnls_gram(X, c0, E, select_dtype=torch.float32)
     assert c32.dtype == D
     gap = (c32.numpy() - ref) / bn2
     assert gap.min() > -1e-14 and gap.max() < 1e-11, (gap.min(), gap.max())
@@ -828,7 +829,7 @@ def test_cone_nnls_gram_matches_scipy():
 def test_friction_cone_owns_its_constants():
     """A FrictionCone builds its NNLS constants once per dtype (kept on the instance, no module
     cache) and gives the same solutions as the plain edge tensor, in float64 and float32."""
-    from scope_torch.nnls import FrictionCone, cone_nnls_gram
+    from scope_torch.cone import FrictionCone, cone_nnls_gram
 
     cone = FrictionCone(0.4, 8, dtype=D)
     torch.testing.assert_close(cone.edges, friction_cone_edges(0.4, 8, dtype=D), rtol=0, atol=0)

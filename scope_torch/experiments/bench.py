@@ -48,14 +48,9 @@ import torch
 
 from .. import fast, sim
 from .. import geometry as geo
+from ..cone import FrictionCone, cone_nnls_from_frame, contact_wrench_basis, friction_cone_edges
 from ..cpf import CPFGrasp
-from ..nnls import (
-    FrictionCone,
-    cone_nnls_from_frame,
-    contact_wrench_basis,
-    friction_cone_edges,
-    nnls,
-)
+from ..nnls import nnls
 from ..progress import progress
 from ..scope import Scope, ScopeConfig
 from .common import (

@@ -301,21 +301,21 @@ def build_info() -> dict[str, Any]:
 def cone_fit(
     R: Any, p: Any, cone: Any, w: Any, weight: Any, *, check: bool = True
 ) -> tuple[Any, Any]:
-    """The friction-cone fit of :func:`scope_torch.nnls.cone_nnls_from_frame` for a shared cone
+    """The friction-cone fit of :func:`scope_torch.cone.cone_nnls_from_frame` for a shared cone
     and a diagonal weight, in the fused kernel: ``(force (..., 3), cost (...))``, no ``alpha``,
     no autograd, CPU float32/float64. The same closed-form candidates, without the refinement
     step and the certificate (the kernel is what CPFGrasp's hot loop uses; agreement with the
     eager solver is tested). ``R (..., 3, 3)``, ``p (..., 3)``, ``w (..., 6)``, ``weight
-    (..., 6)`` broadcast; ``cone`` a :class:`~scope_torch.nnls.FrictionCone`. ``check``:
+    (..., 6)`` broadcast; ``cone`` a :class:`~scope_torch.cone.FrictionCone`. ``check``:
     refuse NaN/inf values and non-positive weights (shapes and dtypes are always checked).
 
     Raises RuntimeError where the kernels are unavailable (see :func:`available`)."""
     import torch
 
-    from ..nnls import FrictionCone
+    from ..cone import FrictionCone
 
     if not isinstance(cone, FrictionCone):
-        raise TypeError(f"cone must be a scope_torch.nnls.FrictionCone, got {type(cone).__name__}")
+        raise TypeError(f"cone must be a scope_torch.cone.FrictionCone, got {type(cone).__name__}")
     ts = {"R": R, "p": p, "w": w, "weight": weight}
     for k, t in ts.items():
         if not isinstance(t, torch.Tensor):
