@@ -7,14 +7,8 @@ import torch
 
 from scope_torch import geometry as geo
 from scope_torch.cone import FrictionCone, friction_cone_edges
-from scope_torch.cpf import (
-    CPFConfig,
-    CPFGrasp,
-    NoContactError,
-    SurfaceSnapper,
-    grasp_wrench_fit,
-    surface_tables,
-)
+from scope_torch.cpf import CPFConfig, CPFGrasp, NoContactError, grasp_wrench_fit
+from scope_torch.cpf_tables import SurfaceSnapper, cost_table, lockstep_tables, surface_tables
 from scope_torch.events import ArmMeasurement
 from scope_torch.objects import load_object
 
@@ -218,11 +212,9 @@ def test_cost_table_mode_equals_per_particle_mode(hex_key, init):
 
 
 def test_cost_table_matches_the_exact_fit_for_every_sample(hex_key):
-    """_cost_table (object-frame Gram form) against cone_nnls_from_frame, sample by sample,
+    """cost_table (object-frame Gram form) against cone_nnls_from_frame, sample by sample,
     with a diagonal and with a full (correlated) noise covariance."""
-    from scope_torch.cpf import _cost_table, _lockstep_tables
-
-    tab = _lockstep_tables([hex_key], False)
+    tab = lockstep_tables([hex_key], False)
     pts, frames = tab["points"], tab["frames"]
     T = _hypotheses(4, seed=1)
     m, _, _ = make_measurement(hex_key, 120)
@@ -232,7 +224,7 @@ def test_cost_table_matches_the_exact_fit_for_every_sample(hex_key):
     full = 0.5 * (full + full.T)
     for weight in (1.0 / ATI, full):
         wt = weight.expand(4, 1, *weight.shape)
-        table = _cost_table(tab, T[:, None], m.wrench.expand(4, 1, 6), wt, edges, 1)
+        table = cost_table(tab, T[:, None], m.wrench.expand(4, 1, 6), wt, edges, 1)
         R = T[:, None, :3, :3] @ frames
         r = (T[:, None, :3, :3] @ pts[..., None])[..., 0] + T[:, None, :3, 3]
         _, _, ref = grasp_wrench_fit(R, r, m.wrench, weight, edges)
@@ -246,9 +238,7 @@ def test_best_costs_is_the_exact_fit_minimised_over_the_region(hex_key):
     cpf = CPFGrasp(CPFConfig(mu=0.8))
     T = _hypotheses(4, seed=1)
     got = cpf.best_costs(m, T)  # (4,)
-    from scope_torch.cpf import _lockstep_tables
-
-    tab = _lockstep_tables([hex_key], CPFConfig().use_contact_region)
+    tab = lockstep_tables([hex_key], CPFConfig().use_contact_region)
     pts, frames = tab["points"], tab["frames"]
     R = T[:, None, :3, :3] @ frames
     r = (T[:, None, :3, :3] @ pts[..., None])[..., 0] + T[:, None, :3, 3]
@@ -277,10 +267,8 @@ def test_run_many_equals_runs_one_after_another(hex_key):
 
 
 def test_multi_snapper_equals_each_objects_snapper(hex_key):
-    from scope_torch.cpf import _lockstep_tables
-
     poker = load_object("poker")
-    tab = _lockstep_tables([hex_key, poker], True)
+    tab = lockstep_tables([hex_key, poker], True)
     g = torch.Generator().manual_seed(4)
     x = torch.stack(
         [

@@ -3,7 +3,7 @@
 * ``cone_fit`` against the certified eager solver ``cone.cone_nnls_from_frame`` (random
   CPFGrasp-like problems and constructed problems with a known optimum on each branch of the
   cone: interior, face, edge, apex), float64 and float32, and its input checks;
-* ``cost_table`` against ``cpf._cost_table`` and the exact per-sample fit;
+* ``cost_table`` against ``cpf_tables.cost_table`` and the exact per-sample fit;
 * CPFGrasp (``cpf_filter``) and SCOPE with the kernels on and off: the same discrete decisions
   (particle indices, kept pose particles), continuous outputs equal to rounding;
 * ``PointClusters.area_below`` (``area_below``) on and off, and against a query of every point;
@@ -27,7 +27,8 @@ import scope_torch as st
 from scope_torch import fast, sim
 from scope_torch import geometry as geo
 from scope_torch.cone import FrictionCone, cone_nnls_from_frame, contact_wrench_basis
-from scope_torch.cpf import CPFConfig, CPFDraws, CPFGrasp, _cost_table, _lockstep_tables
+from scope_torch.cpf import CPFConfig, CPFDraws, CPFGrasp
+from scope_torch.cpf_tables import cost_table, lockstep_tables
 from scope_torch.losses import penetrated_area, point_clusters
 
 D = torch.float64
@@ -67,8 +68,8 @@ def fast_state():
 
 @pytest.fixture
 def kernel_calls(monkeypatch):
-    """The names of the kernels run through ``fast.call`` (cpf.py, losses.py and
-    ``fast.cone_fit`` all go through it), in order."""
+    """The names of the kernels run through ``fast.call`` (cpf.py, cpf_tables.py, losses.py
+    and ``fast.cone_fit`` all go through it), in order."""
     calls: list[str] = []
     real = fast.call
 
@@ -312,12 +313,12 @@ def test_cone_fit_bad_input():
 
 @needs_kernels
 def test_cost_table_kernel_matches_the_cost_table_and_the_exact_fit(events3):
-    """The kernel's (hypotheses x samples) QP costs against cpf._cost_table (object-frame Gram
+    """The kernel's (hypotheses x samples) QP costs against cpf_tables.cost_table (object-frame Gram
     form, float32 candidate selection and float64 costs: ~1e-10 by its docstring, measured
     9.5e-12 relative), CPFGrasp.best_costs and the exact per-sample fit (measured 1.6e-15)."""
     m = events3[0].tool
     obj = m.object
-    tab = _lockstep_tables([obj], True)
+    tab = lockstep_tables([obj], True)
     pts, frames = tab["points"], tab["frames"]
     H = 8
     T = hypotheses(obj, H, seed=0, spread=(0.01, 0.01, 0.3))
@@ -337,8 +338,8 @@ def test_cost_table_kernel_matches_the_cost_table_and_the_exact_fit(events3):
         W.contiguous(),
     )
     assert got.shape == (H, pts.shape[0])
-    with fast.use_fast(False):  # (_cost_table and best_costs use this kernel when enabled)
-        table = _cost_table(tab, T[:, None], w[:, None], W[:, None], cone, 1)
+    with fast.use_fast(False):  # (cost_table and best_costs use this kernel when enabled)
+        table = cost_table(tab, T[:, None], w[:, None], W[:, None], cone, 1)
         best = CPFGrasp(CPFConfig(mu=0.4)).best_costs(m, T)
     torch.testing.assert_close(got, table, rtol=1e-9, atol=1e-9)
     R = T[:, None, :3, :3] @ frames
