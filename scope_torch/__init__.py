@@ -9,7 +9,8 @@
 from . import geometry, io, metrics, sim
 from .active import select_touch, touch_scores
 from .cpf import ContactBelief, CPFConfig, CPFGrasp, NoContactError
-from .events import ArmMeasurement, ContactEvent, GroundTruth, load_events, save_events
+from .events import ArmMeasurement, ContactEvent, GroundTruth
+from .io import load_events, save_events
 from .objects import ObjectModel, load_object
 from .robot import Robot, load_rig, load_robot
 from .scope import Scope, ScopeConfig, ScopeResult

@@ -375,7 +375,7 @@ class PriorDataset:
 
     ``PriorDataset.simulate(n, seed, path=...)`` draws ``sim.sample_dual_arm_events(n, seed)``
     (event i uses the random stream ``(seed, i)``, so different seeds are disjoint sets), writes
-    them with :func:`scope_torch.events.save_events` and reads them back with ``load_events``
+    them with :func:`scope_torch.io.save_events` and reads them back with ``load_events``
     (``PriorDataset.load(path)`` does the latter alone). Hold out by seed: train on one seed,
     validate and evaluate on others (``streams`` records what a dataset holds).
     """
@@ -400,7 +400,7 @@ class PriorDataset:
         **sim_options: Any,
     ) -> PriorDataset:
         from . import sim
-        from .events import load_events, save_events
+        from .io.npz import load_events, save_events
 
         events = sim.sample_dual_arm_events(n, seed=seed, tool=tool, poker=poker, **sim_options)
         if path is not None:
@@ -413,7 +413,7 @@ class PriorDataset:
 
     @classmethod
     def load(cls, path: str | Path) -> PriorDataset:
-        from .events import load_events
+        from .io.npz import load_events
 
         ev = load_events(path)
         seed = ev.info.get("seed")
@@ -421,7 +421,7 @@ class PriorDataset:
         return cls(ev, streams)
 
     def save(self, path: str | Path) -> None:
-        from .events import save_events
+        from .io.npz import save_events
 
         save_events(path, self.events)
 

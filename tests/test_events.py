@@ -1,5 +1,5 @@
 """Events: the per-arm measurements and contact events, their checks (dtypes, devices, the
-required gripper width, misses and strokes) and the .npz round trip."""
+required gripper width, misses and strokes) and their .npz round trip (scope_torch.io.npz)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from scope_torch import sim
-from scope_torch.events import ArmMeasurement, ContactEvent, load_events, save_events
+from scope_torch.events import ArmMeasurement, ContactEvent
+from scope_torch.io import load_events, save_events
 
 D = torch.float64
 

@@ -156,8 +156,8 @@ def test_missing_ray_is_one_line(monkeypatch, capsys):
 
 
 def test_train_prior_events_on_ray_are_the_serial_ones(local_ray, tmp_path):
-    from scope_torch.events import load_events
     from scope_torch.experiments import train_prior
+    from scope_torch.io import load_events
 
     kw = dict(events=3, val_events=2, seed=5, epochs=1, batch_size=4)
     a = train_prior.run(out=tmp_path / "a" / "prior.pt", **kw)

@@ -29,7 +29,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     src = s.add_mutually_exclusive_group(required=True)
     src.add_argument("--bag", help="ROS1 .bag file or ROS2 bag folder (needs the ros extra)")
-    src.add_argument("--events", help="an .npz event file (scope_torch.events.save_events)")
+    src.add_argument("--events", help="an .npz event file (scope_torch.io.save_events)")
     s.add_argument("--config", help="the authors' scope.yaml layout (required with --bag)")
     s.add_argument("--tool", help="our object name or mesh for the held tool (arm_1)")
     s.add_argument("--poker", help="our object name or mesh for the poker (arm_2)")
@@ -52,7 +52,7 @@ def _events(args: argparse.Namespace) -> list[Any]:
 
         ev = read_scope_bag(args.bag, args.config, objects=objects or None, reduce=args.reduce)
         return ev if isinstance(ev, list) else [ev]
-    from ..events import load_events
+    from ..io.npz import load_events
     from ..objects import load_object
 
     ev = load_events(args.events, objects={k: load_object(v) for k, v in objects.items()})

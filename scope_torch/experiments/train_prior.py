@@ -157,7 +157,8 @@ def _simulate_chunked(
 ) -> tuple[PriorDataset, dict[str, Any]]:
     """``PriorDataset.simulate(n, seed, path)`` in chunks (see :func:`run`); the dataset of
     the finished chunks and the chunking record (``failed``: chunks with their events)."""
-    from ..events import load_events, save_events, stack_events
+    from ..events import stack_events
+    from ..io.npz import load_events, save_events
     from .cluster import DEFAULT_RAY_CHUNK, run_chunks
 
     chunk = chunk or (DEFAULT_RAY_CHUNK if address is not None else n)

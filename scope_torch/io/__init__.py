@@ -6,9 +6,9 @@
 * :mod:`scope_torch.io.franka`: libfranka's frames, signs and message definitions.
 """
 
-from ..events import load_events, load_poke_events, save_events, save_poke_events
 from . import franka
 from .bag import BagFormatError, load_config, read_scope_bag, write_scope_bag
+from .npz import load_events, load_poke_events, save_events, save_poke_events
 
 __all__ = [
     "BagFormatError",

@@ -857,9 +857,9 @@ def write_scope_bag(
         cfg[key]["calibration"] = cals[key] if len(events) > 1 else cals[key][0]
         name = getattr(getattr(events[0], arm).object, "name", None)
         if name:
-            from ..events import _object_ref
+            from .npz import object_ref
 
-            cfg[key]["object"] = {"name": _object_ref(getattr(events[0], arm).object)}
+            cfg[key]["object"] = {"name": object_ref(getattr(events[0], arm).object)}
         cfg[key].pop("contact", None)
     cfg["contact"] = cons if len(events) > 1 else cons[0]
     _write(path, ts, ros2, msgs, layout, frames, t_start)
