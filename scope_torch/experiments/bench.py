@@ -24,6 +24,11 @@ What is timed (median of repeated runs after a warm-up; SCOPE's eager ops on
   by the trial's count of solves (``N_os * N_opp * N_cs * 2 objects * N_clp``); their
   per-point penetration loop is not counted, so the reference time is a lower bound. The
   cvxpy optima are checked against ours (cost) on the sampled problems.
+* **several touches**, each as a time and as a multiple of the one trial timed in this run: a
+  touch rig's build, SCOPE's update with memory after touch k (k = 1 .. 6, all touches hits),
+  the info_gain selection over 24 candidates, one planning call (``st.plan_touches``, where the
+  library has it) and the compute of a whole 6-touch episode (updates, selections, planning);
+  with ``--touch-rigs N`` also the build and the episode batched over N rigs (per rig).
 * **scaling**: trial time over N_opp and N_clp (two 1-D sweeps through the paper's point),
   split into CPFGrasp and pair-loss time, with log-log fitted exponents.
 
@@ -98,42 +103,180 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _bench_touches(
-    cfg: ScopeConfig, seed: int, n_candidates: int, n_touches: int, single_s: float
-) -> dict[str, Any]:
-    """Memory and selection on one touch rig: the wall time of each touch's update (SCOPE over
-    every touch so far) and of each selection (info_gain over ``n_candidates``), with the
-    goals' ratios: update k / (k x one single-touch trial), selection / one trial."""
-    from ..active import select_touch
+def _planner() -> Callable[..., Any] | None:
+    """``scope_torch.plan_touches`` where the library has it, else None."""
+    import scope_torch
 
-    rig = sim.TouchRig(seed=seed, n_candidates=n_candidates)
-    scope = Scope(cfg)
+    return getattr(scope_torch, "plan_touches", None)
+
+
+def _episode(
+    scope: Scope, rigs: list[Any], n_touches: int, seed: int, candidates: int, plan: Any
+) -> dict[str, Any]:
+    """One episode on ``rigs`` (one trial, or a batch of them in each call): the standard first
+    poke, then ``n_touches - 1`` times planning (``plan``, else each rig's fixed candidates),
+    the info_gain selection, the touch and SCOPE's update with memory. The compute (updates,
+    selections, planning calls) is timed per call; the simulated touches are not counted. A
+    planning call that raises (``PlanningError``: some trial has no realisable poke) is timed
+    and recorded in ``plan_fallbacks``, and that touch uses the fixed candidates."""
+    from ..active import CandidateSet, select_touch
+    from ..events import stack_events
+
+    for rig in rigs:
+        rig.restart()
+    B = len(rigs)
     gen = torch.Generator().manual_seed(seed)
-    scope.run(rig.touch(None), generator=gen)  # warm-up: this rig's tables
-    select_touch(scope.run(rig.touch(None), generator=gen), rig.candidates, seed=seed)
-    rig.restart()
-    result, update_s, select_s, missed = None, [], [], []
-    for _ in range(n_touches):
+    result, upd, sel, pl, missed, fallbacks = None, [], [], [], [], []
+    for k in range(n_touches):
+        chosen: list[Any] = [None] * B
         if result is not None:
             t0 = time.perf_counter()
-            i = select_touch(result, rig.candidates, seed=seed)
-            select_s.append(time.perf_counter() - t0)
-        else:
-            i = None
-        ev = rig.touch(i)
+            cands = None
+            if plan is not None:
+                try:
+                    cands = plan(result, k=candidates, seed=seed * 1000 + k)
+                    cands = cands if isinstance(cands, list) else [cands]
+                except RuntimeError as exc:  # PlanningError: a trial without a realisable poke
+                    fallbacks.append(f"touch {k + 1}: {exc}")
+                pl.append(time.perf_counter() - t0)
+            planned = cands is not None
+            if not planned:  # no planner, or it found nothing: the rigs' fixed candidates
+                cands = [rig.candidates for rig in rigs]
+            t0 = time.perf_counter()
+            cs = cands[0] if B == 1 else CandidateSet.stack(cands)
+            idx = select_touch(result, cs, seed=seed * 1000 + k)
+            sel.append(time.perf_counter() - t0)
+            idx = [int(idx)] if B == 1 else [int(i) for i in idx]
+            chosen = [c[i] if planned else i for c, i in zip(cands, idx, strict=True)]
+        evs = [rig.touch(c) for rig, c in zip(rigs, chosen, strict=True)]
+        ev = evs[0] if B == 1 else stack_events(evs)
         t0 = time.perf_counter()
         result = scope.run(ev, init=result, generator=gen)
-        update_s.append(time.perf_counter() - t0)
-        missed.append(bool(ev.miss))
+        upd.append(time.perf_counter() - t0)
+        missed.append(float(torch.as_tensor(ev.miss, dtype=torch.float64).mean()))
     return {
-        "candidates": n_candidates,
-        "update_s": update_s,
-        "select_s": select_s,
-        "missed": missed,
-        "single_trial_s": single_s,
-        "update_over_k_trials": [u / ((k + 1) * single_s) for k, u in enumerate(update_s)],
-        "select_over_trial": [x / single_s for x in select_s],
+        "update_s": upd,
+        "select_s": sel,
+        "plan_s": pl,
+        "miss_rate": missed,
+        "plan_fallbacks": fallbacks,
+        "compute_s": sum(upd) + sum(sel) + sum(pl),
     }
+
+
+def _bench_touches(
+    cfg: ScopeConfig,
+    seed: int,
+    n_candidates: int,
+    n_touches: int,
+    single_s: float,
+    rigs: int = 0,
+    quiet: bool = True,
+) -> dict[str, Any]:
+    """Several touches, each cost as a time and as a multiple of one single-touch trial
+    (``single_s``, timed in the same run):
+
+    * ``rig_build``: one ``TouchRig`` (warm: a fresh seed in a process that built one);
+    * ``update``: SCOPE's update with memory after touch k, on a sequence of touches that all
+      hit (the rig's candidates that hit, in order), for every k up to ``n_touches``;
+    * ``select``: the info_gain selection over the candidates (median over the episode);
+    * ``plan``: one ``st.plan_touches`` call (``k = n_candidates``), where the library has it
+      (else ``"unavailable"``);
+    * ``episode``: the compute of one whole ``n_touches``-touch episode (updates, selections,
+      planning calls; planned touches where planning exists, else the fixed candidates);
+    * ``batch`` (``rigs`` > 0): the build and the episode batched over ``rigs`` rigs, per rig.
+    """
+    from ..sim.touch_rig import build_touch_rigs
+
+    plan = _planner()
+    sim.TouchRig(seed=seed + 7919, n_candidates=n_candidates)  # warm-up: models and contexts
+    t0 = time.perf_counter()
+    rig = sim.TouchRig(seed=seed, n_candidates=n_candidates)
+    build_s = time.perf_counter() - t0
+    scope = Scope(cfg)
+    gen = torch.Generator().manual_seed(seed)
+    first = scope.run(rig.touch(None), generator=gen)  # warm-up: this rig's tables
+    from ..active import select_touch
+
+    select_touch(first, rig.candidates, seed=seed)
+    if plan is not None:
+        plan(first, k=n_candidates, seed=seed)  # warm-up
+    # the update at k touches, all hits
+    rig.restart()
+    hits = [e for e in (rig.touch(i) for i in range(len(rig.candidates))) if not e.miss]
+    hits = hits[:n_touches]
+    update_s: dict[int, float] = {}
+    result = None
+    for k, ev in enumerate(hits, 1):
+        t0 = time.perf_counter()
+        result = scope.run(ev, init=result, generator=gen)
+        update_s[k] = time.perf_counter() - t0
+    plan_s = None
+    if plan is not None and result is not None:
+        t0 = time.perf_counter()
+        plan(result, k=n_candidates, seed=seed)
+        plan_s = time.perf_counter() - t0
+    ep = _episode(scope, [rig], n_touches, seed, n_candidates, plan)
+    select_s = statistics.median(ep["select_s"]) if ep["select_s"] else None
+
+    def x(v: float | None) -> float | None:
+        return None if v is None else v / single_s
+
+    out: dict[str, Any] = {
+        "candidates": n_candidates,
+        "touches": n_touches,
+        "search": None if cfg.search is None else asdict(cfg.search),
+        "single_trial_s": single_s,
+        "rig_build": {"s": build_s, "x_trial": x(build_s)},
+        "update": {
+            "k": list(update_s),
+            "s": list(update_s.values()),
+            "x_trial": [x(v) for v in update_s.values()],
+            "hits": len(hits),
+        },
+        "select": {"s": select_s, "x_trial": x(select_s)},
+        "plan": (
+            {"s": plan_s, "x_trial": x(plan_s), "k": n_candidates}
+            if plan_s is not None
+            else "unavailable"
+        ),
+        "episode": {
+            "s": ep["compute_s"],
+            "x_trial": x(ep["compute_s"]),
+            "planned": plan is not None,
+            "update_s": ep["update_s"],
+            "select_s": ep["select_s"],
+            "plan_s": ep["plan_s"],
+            "miss_rate": ep["miss_rate"],
+            "plan_fallbacks": ep["plan_fallbacks"],
+        },
+    }
+    if rigs:
+        _log(quiet, f"bench: the episode batched over {rigs} rigs")
+        t0 = time.perf_counter()
+        many = build_touch_rigs(
+            range(seed + 1, seed + 1 + rigs),
+            n_candidates=n_candidates,
+            quiet=quiet,
+            desc="bench: building touch rigs",
+        )
+        bs = (time.perf_counter() - t0) / rigs
+        epb = _episode(scope, many, n_touches, seed, n_candidates, plan)
+        per = epb["compute_s"] / rigs
+        out["batch"] = {
+            "rigs": rigs,
+            "rig_build": {"s_per_rig": bs, "x_trial": x(bs)},
+            "episode": {
+                "s_per_rig": per,
+                "x_trial": x(per),
+                "update_s_per_rig": [u / rigs for u in epb["update_s"]],
+                "select_s_per_rig": [u / rigs for u in epb["select_s"]],
+                "plan_s_per_rig": [u / rigs for u in epb["plan_s"]],
+                "miss_rate": epb["miss_rate"],
+                "plan_fallbacks": epb["plan_fallbacks"],
+            },
+        }
+    return out
 
 
 def _timed(fn: Callable[[], Any], repeats: int, warmup: int, device: torch.device):
@@ -480,17 +623,23 @@ def run_bench(
     seed: int = 0,
     quiet: bool = True,
     touches: bool = True,
+    touch_rigs: int = 0,
 ) -> dict[str, Any]:
     """Run the benchmark; returns the JSON-ready result (see the module docstring).
 
-    ``touches``: also time SCOPE with memory on a touch rig (``info["touches"]``: each touch
-    update and each next-touch selection over the rig's candidates, against the one-trial time).
+    ``touches``: also time several touches (``info["touches"]``, :func:`_bench_touches`: a rig
+    build, the update at k touches that hit, the selection, a planning call, a whole episode;
+    each as a time and a multiple of one trial); ``touch_rigs`` > 0: also the build and the
+    episode batched over that many rigs.
 
     ``quick``: small sizes (10 batched trials, 50 cvxpy solves, 3-point scaling sweeps at
-    N_os 2, one repeat) for a smoke test; the numbers are then rougher. ``n_os``/``n_cs``
+    N_os 2, one repeat; several touches: 3 touches, 8 candidates, a 2-iteration pose search
+    and 3 chains of 5 steps) for a smoke test; the numbers are then rougher. ``n_os``/``n_cs``
     override the paper's parameters for every SCOPE timing (the reference count follows).
     """
 
+    if isinstance(touch_rigs, bool) or not isinstance(touch_rigs, int) or touch_rigs < 0:
+        raise ValueError(f"touch_rigs must be an integer >= 0, got {touch_rigs!r}")
     saved_kernel_threads = fast._threads[0]
     if threads is not None:
         fast.set_kernel_threads(int(threads))
@@ -517,6 +666,7 @@ def _run_bench(
     seed: int,
     quiet: bool,
     touches: bool,
+    touch_rigs: int,
 ) -> dict[str, Any]:
     dev = resolve_device(device)
     n_threads = set_threads(threads)
@@ -559,6 +709,7 @@ def _run_bench(
             reference=bool(reference),
             scaling=bool(scaling),
             touches=bool(touches),
+            touch_rigs=int(touch_rigs),
             n_os=n_os,
             n_cs=n_cs,
             plot_dir=plot_dir,
@@ -666,7 +817,18 @@ def _run_bench(
 
     if touches and dev.type == "cpu":
         _log(quiet, "bench: several touches on a touch rig")
-        info["touches"] = _bench_touches(cfg, seed, 8 if quick else 32, 2 if quick else 3, t)
+        tcfg = cfg
+        if quick and cfg.search is not None:  # a smoke test: a short search and chains
+            tcfg = replace(cfg, search=replace(cfg.search, iterations=2, chains=3, chain_steps=5))
+        info["touches"] = _bench_touches(
+            tcfg,
+            seed,
+            8 if quick else 24,
+            3 if quick else 6,
+            t,
+            rigs=touch_rigs,
+            quiet=quiet,
+        )
 
     # the authors' way
     n_solves = cfg.n_os * cfg.n_opp * cfg.n_cs * 2 * cfg.n_clp
@@ -851,22 +1013,48 @@ def format_bench(r: dict[str, Any]) -> str:
         L.append(f"one SCOPE trial in float32:   {r['scope_trial_float32_s']:.3f} s")
     if r.get("touches"):
         tc = r["touches"]
+
+        def tx(d: dict[str, Any]) -> str:
+            return f"{d['s']:.3f} s ({d['x_trial']:.1f} x a trial)"
+
+        u = tc["update"]
         L.append(
-            "several touches (one rig): update k = "
+            f"several touches (one rig, {tc['candidates']} candidates; x a trial of "
+            f"{tc['single_trial_s']:.3f} s in this run):"
+        )
+        L.append(f"  rig build: {tx(tc['rig_build'])}")
+        L.append(
+            f"  update at k touches (all hits, {u['hits']} found): "
             + ", ".join(
-                f"{k + 1}: {u:.3f} s ({q:.2f} x k trials)"
-                for k, (u, q) in enumerate(
-                    zip(tc["update_s"], tc["update_over_k_trials"], strict=True)
-                )
+                f"k={k}: {s_:.3f} s ({q:.1f} x)"
+                for k, s_, q in zip(u["k"], u["s"], u["x_trial"], strict=True)
             )
         )
+        if tc["select"]["s"] is not None:
+            L.append(f"  selection (info_gain): {tx(tc['select'])}")
+        pl = tc["plan"]
         L.append(
-            f"  next-touch selection over {tc['candidates']} candidates: "
-            + ", ".join(
-                f"{x:.3f} s ({q:.2f} x a trial)"
-                for x, q in zip(tc["select_s"], tc["select_over_trial"], strict=True)
+            f"  planning call (plan_touches, k={pl['k']}): {tx(pl)}"
+            if isinstance(pl, dict)
+            else "  planning call: unavailable (no scope_torch.plan_touches)"
+        )
+        ep = tc["episode"]
+        L.append(
+            f"  whole {tc['touches']}-touch episode's compute "
+            f"({'planned' if ep['planned'] else 'fixed candidates'}): {tx(ep)}"
+            + (
+                f"; {len(ep['plan_fallbacks'])} planning call(s) found no poke (fixed used)"
+                if ep.get("plan_fallbacks")
+                else ""
             )
         )
+        if "batch" in tc:
+            bt = tc["batch"]
+            L.append(
+                f"  batched over {bt['rigs']} rigs, per rig: build "
+                f"{bt['rig_build']['s_per_rig']:.3f} s ({bt['rig_build']['x_trial']:.1f} x), "
+                f"episode {bt['episode']['s_per_rig']:.3f} s ({bt['episode']['x_trial']:.1f} x)"
+            )
     sw = r.get("kernel_thread_sweep")
     if sw:
         L.append(
@@ -952,6 +1140,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         reference=not args.no_reference,
         scaling=not args.no_scaling,
         touches=not args.no_touches,
+        touch_rigs=args.touch_rigs,
         plot_dir=args.plot,
         seed=args.seed,
         quiet=args.quiet,
@@ -959,6 +1148,16 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     print(format_bench(res))
     write_json(args.json, res)
     return 0
+
+
+def _nonnegative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}")
+    return v
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -1000,6 +1199,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     s.add_argument("--no-scaling", action="store_true", help="skip the scaling sweeps")
     s.add_argument(
         "--no-touches", action="store_true", help="skip the several-touch timings (touch rig)"
+    )
+    s.add_argument(
+        "--touch-rigs",
+        type=_nonnegative_int,
+        default=0,
+        help="also time the several-touch episode batched over this many rigs (e.g. 40; "
+        "0: off, the default: building 40 rigs takes about a minute)",
     )
     s.add_argument("--plot", default=None, help="folder for the scaling figure")
     s.set_defaults(func=_cmd_bench)
