@@ -12,6 +12,7 @@ from .cpf import ContactBelief, CPFConfig, CPFGrasp, NoContactError
 from .events import ArmMeasurement, ContactEvent, GroundTruth
 from .io import load_events, save_events
 from .objects import ObjectModel, load_object
+from .planning import PlanConfig, TouchCandidates, plan_touches, posterior_spread, touch_done
 from .robot import Robot, load_rig, load_robot
 from .scope import Scope, ScopeConfig, ScopeResult
 
@@ -26,10 +27,12 @@ __all__ = [
     "GroundTruth",
     "NoContactError",
     "ObjectModel",
+    "PlanConfig",
     "Robot",
     "Scope",
     "ScopeConfig",
     "ScopeResult",
+    "TouchCandidates",
     "geometry",
     "io",
     "load_events",
@@ -37,8 +40,11 @@ __all__ = [
     "load_rig",
     "load_robot",
     "metrics",
+    "plan_touches",
+    "posterior_spread",
     "save_events",
     "select_touch",
     "sim",
+    "touch_done",
     "touch_scores",
 ]

@@ -215,7 +215,7 @@ class PlanConfig:
     predict_points: tuple[int, int] = (150, 300)
     wide_draws: int = 16
     wide_floor: tuple[float, float] = (0.005, math.radians(5.0))
-    filter_floor: tuple[float, float] = (0.015, math.radians(15.0))
+    filter_floor: tuple[float, float] = (0.02, math.radians(15.0))
     wide_scale: float = 2.0
     wide_share: float = 0.5
     target_tol: float = 0.003
@@ -697,7 +697,7 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     tl_sub = tool.surface_points.to(f64)[::4]
     T_te_w = geo.invert(T_w_te)[:, None]
     clear = torch.ones_like(ok)
-    for s in (-cfg.standoff_max, 0.0, cfg.travel_max):
+    for s in (-cfg.standoff_max, 0.0):  # a guarded stroke stops at the first contact
         T_pe = shift(T_w_pe0, d_w, torch.full_like(tilt, s))
         x_te = geo.transform_points(T_te_w @ T_pe @ T_po_m[:, None], pk_sub)  # (B, M, S, 3)
         clear &= (arm_t.hand_sdf(x_te) > cfg.keepout_margin).all(-1)
@@ -745,6 +745,7 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     # the prediction's poses: the kept pairs, draws of a widened belief about the mean (the
     # kept pairs can be far narrower than the error, above all after one touch), the mean
     W = cfg.wide_draws
+    n_keep = T_po_n.shape[1]
     xzt_m = {k_: v.to(f64).reshape(B, 3) for k_, v in result.estimate_xzt().items()}
     sd = {k_: v.to(f64).reshape(B, 3) for k_, v in posterior_spread(result).items()}
     post = getattr(result, "posterior", None)
@@ -868,10 +869,20 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     # the poking hand's, at the stroke's start, target and end
     js = torch.stack((torch.zeros_like(j0), j0, torch.full_like(j0, P - 1)), -1)  # (B, S, 3)
     T_c = torch.gather(path, 2, js[..., None, None].expand(B, S, 3, 4, 4))  # (B, S, 3, 4, 4)
-    pk_in = T_te_w[:, :, None, None] @ T_c[:, :, :, None] @ T_po_n[:, None, None]
+    # under kept pair i the stroke runs from its start to pair i's predicted stop (or, for a
+    # pair it misses, to its end): the poker is checked at the start and at that stop
+    s_i = sc.s[..., :n_keep].to(f64) / (Pl - 1) * (cfg.standoff_max + cfg.travel_max)
+    s_i = s_i - cfg.standoff_max  # (B, S, n) distance past the target
+    s_i = torch.where(hit[..., :n_keep], s_i, travel[..., None]).clamp(max=travel[..., None])
+    T_stop = T_w_pe0[:, :, None].expand(B, S, n_keep, 4, 4).clone()
+    T_stop[..., :3, 3] = T_stop[..., :3, 3] + s_i[..., None] * d_w[:, :, None]
+    T_chk = torch.cat(
+        (T_c[:, :, :1].expand(B, S, n_keep, 4, 4)[:, :, None], T_stop[:, :, None]), 2
+    )  # (B, S, 2, n, 4, 4)
+    pk_in = T_te_w[:, :, None, None] @ T_chk @ T_po_n[:, None, None]
     x_te = geo.transform_points(pk_in, pk_sub)  # (B, S, 3, n, Np, 3)
     clear = (arm_t.hand_sdf(x_te) > cfg.keepout_margin).flatten(2).all(-1)
-    tl_in = geo.invert(T_c)[:, :, :, None] @ T_w_te[:, None, None, None] @ T_to_n[:, None, None]
+    tl_in = geo.invert(T_chk) @ T_w_te[:, None, None, None] @ T_to_n[:, None, None]
     x_pe = geo.transform_points(tl_in, tl_sub)
     clear &= (arm_p.hand_sdf(x_pe) > cfg.keepout_margin).flatten(2).all(-1)
     stats["rejected_keepout_belief"] = int((alive & ~clear).sum())

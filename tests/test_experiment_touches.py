@@ -82,3 +82,37 @@ def test_touches_cli_chain_steps(tmp_path, capsys):
     rc = main([*args, "--candidates", "4", "--quiet", "--chain-steps", "0", "--json", str(path)])
     opts = json.loads(path.read_text())["options"]
     assert rc == 0 and opts["chain_steps"] == 0 and opts["search"] is True
+
+
+def test_touches_fixed_planner_oracle_stop_and_reseed():
+    """The new options on a tiny case: the rig's fixed candidates, the evaluation-only oracle,
+    the stop rule and the reseeding, with their JSON keys."""
+    cfg = ScopeConfig(n_os=2, n_cs=4, n_opp=4)
+    res = touches.run(
+        trials=1,
+        touches=2,
+        policies=("oracle",),
+        seed=3,
+        candidates=4,
+        config=cfg,
+        planner="fixed",
+        stop_sd=(50.0, 90.0),
+        reseed=1,
+    )
+    assert res["options"]["planner"] == "fixed" and res["options"]["reseed"] == 1
+    r = res["policies"]["oracle"]
+    for row in r["per_touch"]:
+        assert 0 <= row["edge_hit_rate"] <= 1 and 0 <= row["within_threshold"] <= 1
+        assert row["plan_s"] >= 0 and set(row["sd_tool"]) == {"x_mm", "z_mm", "theta_deg"}
+    assert r["per_touch"][0]["plan_s"] == 0.0
+    t = r["touches_to_threshold"]
+    assert len(t["per_trial"]) == 1 and 0 <= t["reached"] <= 1
+    # a wide threshold: the stop comes at the first touch with a posterior, i.e. touch 2
+    assert r["stop"]["touches_used"] == [2]
+    rs = r["reseed"]
+    assert rs["seeds"] == 1 and [x["k"] for x in rs["per_touch"]] == [1, 2]
+    assert all(x["median_range"] == 0.0 for x in rs["per_touch"])  # one seed: no range
+    text = touches.format(res)
+    assert "touches to 5 mm / 3 deg" in text and "reseeded x 1" in text
+    with pytest.raises(ValueError, match="planner must be one of"):
+        touches.run(trials=1, touches=1, planner="nominal")

@@ -417,7 +417,7 @@ def format(res: dict[str, Any]) -> str:  # noqa: A001 - the experiments' common 
     for p, r in res["policies"].items():
         lines.append(f"policy {p}:")
         lines.append(
-            "  k   E_agg          poker cm / deg     tool cm / deg      right  misses  edges  "
+            "  k   E_agg          poker cm / deg     tool cm / deg      right mode  misses  edges  "
             "tool sd mm/mm/deg   touch s  select s  plan s"
         )
         for row in r["per_touch"]:
@@ -427,7 +427,7 @@ def format(res: dict[str, Any]) -> str:  # noqa: A001 - the experiments' common 
                 f"  {row['k']}  {row['e_agg']:5.2f} +- {row['e_agg_sem']:4.2f}   "
                 f"{pk['trans_cm']:5.2f} / {pk['rot_deg']:5.1f}     "
                 f"{tl['trans_cm']:5.2f} / {tl['rot_deg']:5.1f}      {row['right_mode']:4.2f}"
-                f"   {row['miss_rate']:4.2f}   {row.get('edge_hit_rate', 0.0):4.2f}   "
+                f"        {row['miss_rate']:4.2f}   {row.get('edge_hit_rate', 0.0):4.2f}   "
                 f"{sd['x_mm']:4.1f}/{sd['z_mm']:4.1f}/{sd['theta_deg']:4.1f}      "
                 f"{row['touch_s']:5.2f}    {row['select_s']:5.2f}    {row.get('plan_s', 0.0):5.2f}"
             )
@@ -540,7 +540,7 @@ def _cmd(args: argparse.Namespace) -> int:
         config = ScopeConfig(search=None)
     elif args.chain_steps is not None:
         config = ScopeConfig(search=PoseSearchConfig(chain_steps=args.chain_steps))
-    check_chunkable(args, plot=args.plot)  # --ray / --chunk: .cluster, merged there
+    check_chunkable(args, plot=args.plot, reseed=args.reseed)  # --ray / --chunk: .cluster
     kw = dict(
         trials=args.trials,
         touches=args.touches,
