@@ -146,6 +146,27 @@ def test_merge_generic_pools_means_and_standard_errors():
     assert [t[0] for t in out["policies"]["random"]["e_agg_trials"]] == list(x)
 
 
+def test_merge_touches_recomputes_the_median_touches_to_threshold():
+    # chunks of 3, 1 and 4 trials, budget 3 touches; None: never within the threshold
+    ttt = [[1, None, 2], [3], [None, 2, 1, 1]]
+
+    def res(t):
+        return {
+            "trials": len(t),
+            "touches": 3,
+            "seed": 0,
+            "policies": {
+                "random": {"touches_to_threshold": {"per_trial": t, "median": 99.0, "reached": 0.5}}
+            },
+        }
+
+    out = cluster._merge_touches([(0, len(t), res(t)) for t in ttt])
+    t = out["policies"]["random"]["touches_to_threshold"]
+    assert t["per_trial"] == [1, None, 2, 3, None, 2, 1, 1]
+    # by hand: 1 1 1 2 2 3 4 4 (the two unreached as 4 = budget + 1): median (2 + 2) / 2
+    assert t["median"] == 2.0
+
+
 def test_missing_ray_is_one_line(monkeypatch, capsys):
     import sys
 

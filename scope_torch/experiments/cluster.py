@@ -134,6 +134,9 @@ def init_ray(address: str, quiet: bool = True) -> Any:
         if quiet:
             kw["logging_level"] = "ERROR"
         if address == "local":
+            # workers at the driver's priority (Ray's default niceness 15 starves them on a
+            # machine shared with other work); RAY_worker_niceness set by the user wins
+            os.environ.setdefault("RAY_worker_niceness", "0")
             ray.init(include_dashboard=False, **kw)
         else:
             ray.init(address=address, **kw)
@@ -295,6 +298,33 @@ def merge_generic(parts: list[tuple[int, Any]], lengths: bool = True) -> Any:
     return v0
 
 
+def _merge_touches(done: list[tuple[int, int, Any]]) -> Any:
+    """``eval touches``: :func:`merge_generic`, then per policy the median touches to the
+    threshold from the merged per-trial values, by the rule of ``touches.run_policy`` (trials
+    that never reach it count as beyond the budget; None when fewer than half reach it)."""
+    out = merge_generic([(k, r) for _, k, r in done])
+    budget = int(out.get("touches", 0))
+    for pol in out.get("policies", {}).values():
+        t = pol.get("touches_to_threshold")
+        if not isinstance(t, dict) or "per_trial" not in t:
+            continue
+        ttt, n = t["per_trial"], len(t["per_trial"])
+        reached = [x for x in ttt if x is not None]
+        allv = sorted(reached + [budget + 1] * (n - len(reached)))
+        t["median"] = None
+        if reached and 2 * len(reached) >= n:
+            t["median"] = (
+                float(allv[(n - 1) // 2]) if n % 2 else 0.5 * (allv[n // 2 - 1] + allv[n // 2])
+            )
+    return out
+
+
+#: merges of experiments without a ``merge`` of their own, by module
+_MERGES: dict[str, Callable[[list[tuple[int, int, Any]]], Any]] = {
+    "scope_torch.experiments.touches": _merge_touches,
+}
+
+
 def _per_trial(xs: list[Any], ws: list[int]) -> bool:
     """Lists of numbers (or None), each as long as its chunk's trials."""
     return all(
@@ -350,12 +380,13 @@ def chunked(
         functools.partial(_chunk_call, run, kw, count_key), n, chunk, address, quiet, label
     )
     if res.done:
+        merge = merge or _MERGES.get(getattr(run, "__module__", ""))
         if merge is not None:
             out = merge(res.done)
         else:
             out = merge_generic([(k, r) for _, k, r in res.done])
-            if "seed" in out:
-                out["seed"] = seed
+        if offset and "seed" in out:
+            out["seed"] = seed
     else:
         out = {"seed": seed, count_key: 0}
     missing = [i for a, k, _ in res.failed for i in range(a, a + k)]
