@@ -371,11 +371,12 @@ class MDNPrior(nn.Module, PosePrior):
 
 # ------------------------------------------------------------------------------ data
 class PriorDataset:
-    """Simulated contact events (with truth) and their per-object features and targets.
+    """Contact events with truth (simulated: the prior learns from true poses) and their
+    per-object features and targets.
 
-    ``PriorDataset.simulate(n, seed, path=...)`` draws ``sim.sample_dual_arm_events(n, seed)``
-    (event i uses the random stream ``(seed, i)``, so different seeds are disjoint sets), writes
-    them with :func:`scope_torch.io.save_events` and reads them back with ``load_events``
+    ``PriorDataset.from_events(sim.sample_dual_arm_events(n, seed), path=...)`` (event i uses
+    the random stream ``(seed, i)``, so different seeds are disjoint sets) writes them with
+    :func:`scope_torch.io.save_events` and reads them back with ``load_events``
     (``PriorDataset.load(path)`` does the latter alone). Hold out by seed: train on one seed,
     validate and evaluate on others (``streams`` records what a dataset holds).
     """
@@ -390,26 +391,28 @@ class PriorDataset:
         self._features: dict[tuple[str, tuple[str, ...]], torch.Tensor] = {}
 
     @classmethod
-    def simulate(
-        cls,
-        n: int,
-        seed: int = 0,
-        path: str | Path | None = None,
-        tool: str = "wrench",
-        poker: str = "poker",
-        **sim_options: Any,
-    ) -> PriorDataset:
-        from . import sim
+    def from_events(cls, events: Any, path: str | Path | None = None) -> PriorDataset:
+        """The dataset of ``events`` (a batched ContactEvent, one batch dimension); with
+        ``path`` they are written there (:func:`scope_torch.io.save_events`) and read back,
+        their objects kept. ``streams`` is ``[(seed, n)]`` when ``events.info`` names the
+        sampler's ``seed``, else empty.
+
+        Raises TypeError (before writing anything) unless ``events`` is a batched ContactEvent.
+        """
+        from .events import ContactEvent
         from .io.npz import load_events, save_events
 
-        events = sim.sample_dual_arm_events(n, seed=seed, tool=tool, poker=poker, **sim_options)
+        if not isinstance(events, ContactEvent) or len(events.batch_shape) != 1:
+            raise TypeError("PriorDataset needs a batched ContactEvent (one batch dimension)")
         if path is not None:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
             save_events(path, events)
             events = load_events(
                 path, objects={"poker": events.poker.object, "tool": events.tool.object}
             )
-        return cls(events, [(int(seed), int(n))])
+        seed = events.info.get("seed")
+        streams = [(int(seed), int(events.batch_shape[0]))] if seed is not None else []
+        return cls(events, streams)
 
     @classmethod
     def load(cls, path: str | Path) -> PriorDataset:

@@ -147,7 +147,8 @@ def _prior() -> dict[str, Any]:
     from scope_torch import priors
 
     tmp = Path(tempfile.mkdtemp())
-    data = priors.PriorDataset.simulate(6, seed=0, path=tmp / "train.npz")
+    events = st.sim.sample_dual_arm_events(6, seed=0)
+    data = priors.PriorDataset.from_events(events, path=tmp / "train.npz")
     model = priors.MDNPrior(priors.MDNConfig(n_components=3, hidden=16, layers=1), seed=0)
     priors.train_prior(model, data, epochs=5, lr=1e-2, batch_size=3, seed=0)
     ctx = {"event": data.events[:2], "object": "tool"}

@@ -6,6 +6,7 @@ import math
 import pytest
 import torch
 
+from scope_torch import sim
 from scope_torch.events import ContactEvent
 from scope_torch.priors import (
     MDNConfig,
@@ -28,7 +29,7 @@ TINY = MDNConfig(n_components=3, hidden=16, layers=1)
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     path = tmp_path_factory.mktemp("prior") / "train.npz"
-    return PriorDataset.simulate(6, seed=0, path=path)
+    return PriorDataset.from_events(sim.sample_dual_arm_events(6, seed=0), path=path)
 
 
 @pytest.fixture(scope="module")
@@ -231,6 +232,11 @@ def test_bad_inputs(tmp_path, dataset, trained):
         load_prior(tmp_path / "missing.pt")
     with pytest.raises(ValueError, match="features"):
         model.mixture(torch.zeros(3, 5))
+    # not a batched event: refused before anything is written
+    for not_a_batch in (ev[0], "events.npz"):
+        with pytest.raises(TypeError, match="batched ContactEvent"):
+            PriorDataset.from_events(not_a_batch, path=tmp_path / "nothing" / "x.npz")
+    assert not (tmp_path / "nothing").exists()
 
 
 def test_scope_always_holds_a_prior_and_the_box_prior_follows_the_event_device():

@@ -71,8 +71,8 @@ def run(
     tpath = ddir / f"prior_train_seed{seed}.npz"
     vpath = ddir / f"prior_val_seed{seed + 1}.npz"
     if ray is None and chunk is None:
-        train = PriorDataset.simulate(events, seed=seed, path=tpath, tool=tool, poker=poker)
-        val = PriorDataset.simulate(n_val, seed=seed + 1, path=vpath, tool=tool, poker=poker)
+        train = PriorDataset.from_events(_sample_chunk(0, events, seed, tool, poker), tpath)
+        val = PriorDataset.from_events(_sample_chunk(0, n_val, seed + 1, tool, poker), vpath)
         chunking = None
     else:
         train, c1 = _simulate_chunked(events, seed, tpath, ray, chunk, quiet, tool, poker)
@@ -155,8 +155,9 @@ def _simulate_chunked(
     tool: str,
     poker: str,
 ) -> tuple[PriorDataset, dict[str, Any]]:
-    """``PriorDataset.simulate(n, seed, path)`` in chunks (see :func:`run`); the dataset of
-    the finished chunks and the chunking record (``failed``: chunks with their events)."""
+    """``PriorDataset.from_events`` of ``n`` events of stream ``seed``, simulated in chunks (see
+    :func:`run`) and saved to ``path``: the dataset of the finished chunks and the chunking
+    record (``failed``: chunks with their events)."""
     from ..events import stack_events
     from ..io.npz import load_events, save_events
     from .cluster import DEFAULT_RAY_CHUNK, run_chunks
