@@ -10,28 +10,56 @@ import scope_torch
 
 ROOT = Path(scope_torch.__file__).resolve().parent
 
-#: the bottom layers: they import nothing from the estimators, experiments or cli
-BOTTOM = (
-    "fast",
-    "geometry",
-    "nnls",
-    "resample",
-    "particle_filter",
-    "devices",
-    "events",
-    "objects",
-    "robot",
-    "losses",
-    "cpf",
-    "cpf_robot",
-    "grasp",
-    "observer",
-    "pose_prior",
-    "pose_search",
-    "io",
-)
-ESTIMATORS = ("scope", "refine", "priors", "active", "filters")
-TOP = ("experiments", "cli", "evaluate", "bench")
+#: The layers, bottom to top. Each module and package of scope_torch sits in exactly one; a module
+#: imports only from the layers that ``MAY_IMPORT`` names for its own.
+LAYERS: dict[str, tuple[str, ...]] = {
+    # foundations: geometry, the solvers, data and files, the robot and objects, the contact
+    # models; they import nothing from the layers above
+    "bottom": (
+        "_paths",
+        "_tensor_checks",
+        "calibration",
+        "cone",
+        "cpf",
+        "cpf_robot",
+        "cpf_tables",
+        "devices",
+        "events",
+        "fast",
+        "geometry",
+        "grasp",
+        "io",
+        "losses",
+        "nnls",
+        "objects",
+        "observer",
+        "particle_filter",
+        "pose_prior",
+        "pose_search",
+        "progress",
+        "resample",
+        "robot",
+        "stroke",
+    ),
+    # choosing and planning the next touch from a belief (no estimator inside)
+    "planning": ("active", "planning"),
+    "estimators": ("scope", "refine", "priors"),
+    # the simulated rig: what a real robot does not have; it serves the evaluations
+    "sim": ("sim",),
+    # scoring against the truth and pictures
+    "report": ("metrics", "viz"),
+    "top": ("experiments", "cli"),
+}
+MAY_IMPORT: dict[str, set[str]] = {
+    "bottom": {"bottom"},
+    "planning": {"bottom", "planning"},
+    "estimators": {"bottom", "planning", "estimators"},
+    "sim": {"bottom", "planning", "sim"},
+    "report": {"bottom", "planning", "estimators", "report"},
+    "top": set(LAYERS),
+}
+#: the package itself (``import scope_torch as st``) re-exports the public names of every layer,
+#: ``st.sim`` included; it is no layer
 
 
 def _modules() -> dict[str, tuple[Path, bool]]:
@@ -109,9 +137,15 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
-def _in(m: str, names: tuple[str, ...]) -> bool:
-    rel = m.split(".", 1)[1] if "." in m else ""
-    return any(rel == n or rel.startswith(n + ".") for n in names)
+def _rel(m: str) -> str:
+    return m.split(".", 1)[1] if "." in m else ""
+
+
+def layer_of(m: str) -> str | None:
+    """The layer of module ``m`` (``scope_torch.x.y`` is in the layer that names ``x``)."""
+    top = _rel(m).split(".")[0]
+    hits = [name for name, members in LAYERS.items() if top in members]
+    return hits[0] if len(hits) == 1 else None
 
 
 def test_the_scan_sees_function_level_and_relative_imports():
@@ -121,9 +155,12 @@ def test_the_scan_sees_function_level_and_relative_imports():
     assert "scope_torch.sim" in g["scope_torch.experiments.common"]  # inside sample_events
 
 
-def test_no_cycle_through_the_experiments_or_the_cli():
-    for comp in cycles(import_graph()):
-        assert not any(_in(m, TOP) for m in comp), comp
+def test_every_module_sits_in_one_existing_layer():
+    top_level = {_rel(m).split(".")[0] for m in _modules() if m != "scope_torch"}
+    named = [n for members in LAYERS.values() for n in members]
+    assert sorted(n for n in set(named) if named.count(n) > 1) == []  # one layer each
+    assert sorted(set(named) - top_level) == []  # no layer names a module that does not exist
+    assert sorted(top_level - set(named)) == []  # every module and package is placed
 
 
 def test_no_import_cycle():
@@ -133,11 +170,23 @@ def test_no_import_cycle():
 def test_nothing_imports_upward():
     bad = []
     for m, deps in import_graph().items():
+        if m == "scope_torch":
+            continue
         for d in deps:
-            if _in(m, BOTTOM) and _in(d, (*ESTIMATORS, *TOP)):
-                bad.append(f"{m} -> {d}")
-            elif _in(m, ESTIMATORS) and _in(d, TOP):
-                bad.append(f"{m} -> {d}")
-            elif not _in(m, TOP) and m != "scope_torch" and _in(d, TOP):
-                bad.append(f"{m} -> {d}")
+            if d != "scope_torch" and layer_of(d) not in MAY_IMPORT[layer_of(m)]:
+                bad.append(f"{m} ({layer_of(m)}) -> {d} ({layer_of(d)})")
+            elif d == "scope_torch" and layer_of(m) != "top":
+                bad.append(f"{m} ({layer_of(m)}) -> scope_torch (the whole package)")
+    assert bad == []
+
+
+def test_only_the_experiments_and_the_cli_import_the_simulator():
+    """A real robot estimates and plans without ``sim/``: nothing outside sim/, experiments/
+    and cli imports it (the package root re-exports it as ``st.sim``)."""
+    bad = [
+        f"{m} -> {d}"
+        for m, deps in import_graph().items()
+        for d in deps
+        if layer_of(d) == "sim" and m != "scope_torch" and layer_of(m) not in ("sim", "top")
+    ]
     assert bad == []
