@@ -886,7 +886,8 @@ def test_raw_kernels_refuse_bad_arguments():
 def test_build_key_changes_with_what_makes_a_build_incompatible(monkeypatch, tmp_path):
     """The build directory's key: the same for the same environment (and for a change that
     cannot matter, an unrelated variable), different when torch's version or install, the
-    Python, the compiler or the flags differ (each monkeypatched in turn)."""
+    Python, the compiler, the flags or the sources' checkout differ (each monkeypatched in
+    turn)."""
     import sys
 
     monkeypatch.setenv("SCOPE_TORCH_CACHE", str(tmp_path))
@@ -921,7 +922,12 @@ def test_build_key_changes_with_what_makes_a_build_incompatible(monkeypatch, tmp
     monkeypatch.setenv("CXXFLAGS", "-march=native")
     k_env = changed()
     k_flags = changed(cflags=("-O2",))
-    keys = [k_torch, k_git, k_install, k_py, k_prefix, k_exe, k_cxx, k_env, k_flags]
+    # another checkout of the same sources (ninja's build file names the source paths)
+    monkeypatch.setattr(fast, "_SOURCES", tuple(tmp_path / p.name for p in fast._SOURCES))
+    for p, q in zip(fast._SOURCES, parts["source_paths"], strict=True):
+        p.write_bytes(open(q, "rb").read())
+    k_checkout = changed()
+    keys = [k_torch, k_git, k_install, k_py, k_prefix, k_exe, k_cxx, k_env, k_flags, k_checkout]
     assert base not in keys and len(set(keys)) == len(keys)
     assert fast.build_key() == (base, parts)  # everything restored: the same key again
 

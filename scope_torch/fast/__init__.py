@@ -14,7 +14,8 @@ a friction-cone fit kernel for the many small problems of the loop (no autograd)
 * ``enabled()`` -- available and not switched off: ``SCOPE_TORCH_FAST=0`` in the environment,
   or ``use_fast(False)`` (also a context manager), selects the eager path everywhere.
 * The build goes to ``$SCOPE_TORCH_CACHE/ext/scope_torch_fast_<key>/``, one directory per
-  environment: the key hashes everything that makes a build incompatible (the source, torch's
+  environment: the key hashes everything that makes a build incompatible (the source and its
+  path, torch's
   version, git version, C++ ABI and install path, Python's version, ``sys.prefix`` and
   executable, the compiler and the flags; :func:`build_key`), so two virtual environments on
   one machine keep their own builds instead of rebuilding each other's. The first build
@@ -106,15 +107,18 @@ def build_key(
 ) -> tuple[str, dict[str, Any]]:
     """``(key, parts)``: the hash that names the build directory, and what it hashes.
 
-    A build is reused only by a process that could have produced it: the same kernel source,
-    the same torch (version, git version, C++11 ABI, install path), the same Python (version,
-    ABI tag, ``sys.prefix``, the executable's real path) and the same compiler and flags
-    (``cflags``, ``ldflags`` and ``$CFLAGS`` / ``$CXXFLAGS`` / ``$LDFLAGS``). Cheap: nothing is
-    run."""
+    A build is reused only by a process that could have produced it: the same kernel source
+    at the same path (a second checkout builds its own), the same torch (version, git version,
+    C++11 ABI, install path), the same Python (version, ABI tag, ``sys.prefix``, the
+    executable's real path) and the same compiler and flags (``cflags``, ``ldflags`` and
+    ``$CFLAGS`` / ``$CXXFLAGS`` / ``$LDFLAGS``). Cheap: nothing is run."""
     import torch
 
     parts: dict[str, Any] = {
         "source_sha256": hashlib.sha256(b"".join(p.read_bytes() for p in _SOURCES)).hexdigest(),
+        # the sources' location: torch's build file names them, and ninja rebuilds a directory
+        # whose build file changed (two checkouts sharing one venv would rebuild each other's)
+        "source_paths": [_real(str(p)) for p in _SOURCES],
         "torch": {
             "version": str(torch.__version__),
             "git_version": str(getattr(torch.version, "git_version", "")),
