@@ -654,6 +654,7 @@ def joint_contact(
     tangency_sigma: float | None = None,
     model_sigma: tuple[float, float] | None = None,
     pairwise: bool = False,
+    normals: str = "tool",
 ) -> dict[str, torch.Tensor]:
     """One contact, from the geometry of a pose pair, explaining both arms' wrenches.
 
@@ -677,6 +678,13 @@ def joint_contact(
     ``pairwise=True`` scores only the pairs ``(T_poker[..., i], T_tool[..., i])`` (both
     ``(*B, N, 4, 4)``), the same values as the diagonal of the full table at a ``1/N`` of the
     work (the pose search's chains).
+
+    ``normals``: which contact normal the friction cones are about. "tool" (default): the
+    tool SDF's gradient at the contact. "both": also the poker's own normal at its contact
+    sample (reversed), and each pair takes the better of the two explanations (the tangency
+    term belongs to the first only). Where the poker's smooth tip or rod rests on an edge or
+    corner of the tool, the physical normal is the poker's, and the tool's gradient there is
+    tens of degrees off it (docs/multitouch.md, "Edges"); on a face both agree.
 
     Returns ``{"L_J", "gap", "tangency", "qp_tool", "qp_poker"}``, each ``(*B, Np, Nt)``
     (``(*B, N)`` with ``pairwise``).
@@ -723,6 +731,14 @@ def joint_contact(
     # the poker arm: the same world point, the reverse normal, in the poker's E frame
     R_p = T_et[..., :3, :3] @ geo.rotation_from_z(-n)
     r_p = (T_et[..., :3, :3] @ c[..., None])[..., 0] + T_et[..., :3, 3]
+    if normals not in ("tool", "both"):
+        raise ValueError(f"joint_contact: normals must be 'tool' or 'both', got {normals!r}")
+    both = normals == "both"
+    if both:  # the second explanation: the normal is the poker's (reversed), same point
+        n2 = -n_p / n_p.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        R_t = torch.stack((R_t, Tt[..., :3, :3] @ geo.rotation_from_z(n2)))
+        R_p = torch.stack((R_p, T_et[..., :3, :3] @ geo.rotation_from_z(-n2)))
+        r_t, r_p = torch.stack((r_t, r_t)), torch.stack((r_p, r_p))
     cone = FrictionCone(mu, n_f, dtype=dt, device=T_poker.device)
     b = len(event.batch_shape)
     out = {"gap": gap, "tangency": tangency}
@@ -736,9 +752,17 @@ def joint_contact(
         tail = W.shape[b:]
         W = W.reshape(*W.shape[:b], *pair, *tail).expand(*R.shape[:-2], *tail)
         out[k] = _cone_costs(R, r, cone, w.expand(*R.shape[:-2], 6), W)
-    out["L_J"] = out["qp_tool"] + out["qp_poker"] + (gap / gap_sigma).square()
-    if tangency_sigma is not None:
-        out["L_J"] = out["L_J"] + tangency / tangency_sigma**2
+    g2 = (gap / gap_sigma).square()
+    L = out["qp_tool"] + out["qp_poker"] + g2
+    if not both:
+        out["L_J"] = L if tangency_sigma is None else L + tangency / tangency_sigma**2
+        return out
+    L_tool = L[0] if tangency_sigma is None else L[0] + tangency / tangency_sigma**2
+    use_poker = L[1] < L_tool
+    out["normal_from_poker"] = use_poker
+    out["L_J"] = torch.where(use_poker, L[1], L_tool)
+    for k in ("qp_tool", "qp_poker"):
+        out[k] = torch.where(use_poker, out[k][1], out[k][0])
     return out
 
 

@@ -69,6 +69,9 @@ class PoseSearchConfig:
         robust: None, or the scale ``c`` of a Cauchy loss on each touch's ``L_J``:
             ``c log(1 + L_J / c)`` (equal to ``L_J`` for small values, logarithmic beyond
             ``c``), so that one touch the model cannot explain does not outweigh the others.
+        normals: the joint contact model's normal (:func:`~scope_torch.losses.joint_contact`):
+            "tool" (the tool SDF's gradient) or "both" (the better of that and the poker's own
+            normal, for the poker's smooth tip or rod on the tool's edges and corners).
         min_hits: SCOPE runs the search only for the trials with at least this many touches
             that hit; the others keep the filter's kept pairs.
         spread: the kept pairs' weights are ``exp(spread * S)`` (S is a sum of squared whitened
@@ -91,6 +94,7 @@ class PoseSearchConfig:
     force_sigma: float = 0.05
     lever_sigma: float = 0.002
     robust: float | None = None
+    normals: str = "tool"
     min_hits: int = 1
     spread: float = -0.5
     chains: int = 12
@@ -145,6 +149,10 @@ class PoseSearchConfig:
                 raise ValueError(
                     f"PoseSearchConfig.{name} must be {what}, got {getattr(self, name)!r}"
                 )
+        if self.normals not in ("tool", "both"):
+            raise ValueError(
+                f"PoseSearchConfig.normals must be 'tool' or 'both', got {self.normals!r}"
+            )
         rb = self.robust
         if rb is not None and (
             isinstance(rb, bool) or not isinstance(rb, (int, float)) or not rb > 0

@@ -150,9 +150,8 @@ class ScopeConfig:
             all touches (:meth:`~scope_torch.cpf.CPFGrasp.best_costs`: the best QP cost over
             the object's whole contact region) start the run. A single touch cannot tell the
             modes of the tool's rotation apart, so the previous particles may all sit in a wrong
-            one; the touches so far may tell. 0: continue from the previous particles only. On
-            24 tuning rigs the effect on E_agg after three touches was a trend within the noise
-            (docs/multitouch.md); it costs about one trial's cost-table work per touch so far.
+            one; the touches so far may tell. 0: continue from the previous particles only.
+            Its measured effect and cost: docs/multitouch.md ("Memory").
         soft_touch: several touches: what a touch that only one arm detects does (a hit whose
             force on the other arm is within ``CPFConfig.min_force_sigma`` of that arm's noise:
             at a Franka's joint-torque noise a push of a few newtons often is, while the
@@ -178,13 +177,9 @@ class ScopeConfig:
             samples become the result's poses (equal weights; without the chains the search's
             best pairs, weights ``exp(search.spread * S)``), with CPFGrasp's contacts re-fitted
             on them, and the posterior mean is the estimate (:attr:`ScopeResult.posterior`).
-            A single touch is never searched (the paper's SCOPE). On 40 fresh rigs the search
-            lowered E_agg after three info_gain touches by 0.95 +- 0.30 (seeds 3000-3039), and
-            the chains by another 0.61 +- 0.22 over 80 rigs (seeds 4000-4039 and 5000-5039:
-            0.95 +- 0.34 and 0.26 +- 0.26), paired (docs/multitouch.md, "What one more touch
-            buys"). Cost on 2 cores: the search about 0.2-0.3 s per trial and update, the
-            chains about 1.4-1.6 s per update of one trial and 0.35 s per trial in a batch
-            of 40 (``chain_steps`` sets it).
+            A single touch is never searched (the paper's SCOPE). What the search and the
+            chains buy, and what they cost: docs/multitouch.md ("What one more touch buys") and
+            docs/results.md (speed); ``chain_steps`` sets the chains' cost.
     """
 
     n_clp: int = 20
@@ -1200,6 +1195,7 @@ class Scope:
                 s.tangency_sigma,
                 (s.force_sigma, s.lever_sigma),
                 pairwise=pairwise,
+                normals=s.normals,
             )["L_J"]
             if s.robust is not None:
                 j = s.robust * torch.log1p(j / s.robust)

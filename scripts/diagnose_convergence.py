@@ -34,6 +34,7 @@ from scope_torch.active import CandidateSet, select_touch
 from scope_torch.events import stack_events
 from scope_torch.losses import joint_contact
 from scope_torch.metrics import pose_errors
+from scope_torch.pose_search import PoseSearchConfig
 
 
 def log(msg: str) -> None:
@@ -60,6 +61,7 @@ def summed_score(sc: st.Scope, events, T_p: torch.Tensor, T_t: torch.Tensor):
         s.tangency_sigma,
         (s.force_sigma, s.lever_sigma),
         pairwise=True,
+        normals=s.normals,
     )
     j = jc["L_J"]
     miss = torch.as_tensor(ev.miss).expand(B, K)
@@ -90,16 +92,24 @@ def main() -> int:
     ap.add_argument("--reseeds", type=int, default=4)
     ap.add_argument("--tool", default="wrench")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--normals", default="tool", help="PoseSearchConfig.normals")
+    ap.add_argument("--chains", type=int, default=None, help="PoseSearchConfig.chains")
+    ap.add_argument("--chain-steps", type=int, default=None, help="PoseSearchConfig.chain_steps")
     a = ap.parse_args()
     at = [int(x) for x in a.at.split(",")]
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     rigs = [st.sim.TouchRig(tool=a.tool, poker="poker", seed=a.seed + b) for b in range(a.rigs)]
     log(f"built {a.rigs} rigs in {time.perf_counter() - t0:.0f} s")
-    sc = st.Scope(st.ScopeConfig())
+    kw = {"normals": a.normals}
+    if a.chains is not None:
+        kw["chains"] = a.chains
+    if a.chain_steps is not None:
+        kw["chain_steps"] = a.chain_steps
+    sc = st.Scope(st.ScopeConfig(search=PoseSearchConfig(**kw)))
     gen = torch.Generator().manual_seed(a.seed)
     cands = CandidateSet.stack([r.candidates for r in rigs])
-    events, online, result, idx = [], [], None, None
+    events, online, misses, result, idx = [], [], [], None, None
     for k in range(1, a.touches + 1):
         if k > 1:
             idx = select_touch(result, cands, policy="info_gain", seed=a.seed * 1000 + k)
@@ -108,21 +118,24 @@ def main() -> int:
         events.append(ev)
         result = sc.run(ev, init=result, generator=gen)
         online.append(pose_errors(result, ev.truth)["e_agg"].double())
+        misses.append(torch.as_tensor(ev.miss).expand(a.rigs).tolist())
         log(
             f"online touch {k}: E_agg {float(online[-1].mean()):.2f} "
             f"({time.perf_counter() - t0:.0f} s)"
         )
     truth = events[0].truth.T_ee_obj
     out = {
+        "search": kw,
         "rigs": a.rigs,
         "seed": a.seed,
         "tool": a.tool,
         "touches": a.touches,
         "online_e_agg": [x.tolist() for x in online],
+        "misses": misses,
         "at": {},
     }
     mesh = rigs[0].tool.mesh if hasattr(rigs[0].tool, "mesh") else None
-    for k in at:
+    for k in at if a.reseeds > 0 else []:
         evs = events[:k]
         res = []
         for r in range(a.reseeds):

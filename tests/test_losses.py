@@ -217,3 +217,31 @@ def test_register_pair_loss_checks_the_smooth_variant():
     got = {n: (lo.smooth is not None, lo.smooth_weight) for n, lo in losses.PAIR_LOSSES.items()}
     assert got["penetration"] == (True, "eta_pen")
     assert got["contact"] == (True, "eta_c") and got["force"] == (True, "eta_f")
+
+
+def test_joint_contact_with_both_normals_fits_the_truth_at_edges():
+    """Where the poker's smooth tip or rod meets an edge of the tool, the physical contact
+    normal is the poker's and the tool SDF's gradient is tens of degrees off it: the
+    tool-normal model then scores the true pose pair far above its noise. With
+    ``normals="both"`` every hit of these touches fits at the truth within the whitened noise
+    (L_J below 10: two friction-cone fits of a few units each plus the gap), and the value is
+    never above the tool-normal model's (it keeps the better explanation)."""
+    from scope_torch import sim
+
+    n = 0
+    for seed, touches in ((99001, (None,)), (33002, (None, 17))):
+        rig = sim.TouchRig(tool="wrench", poker="poker", seed=seed)
+        for i in touches:
+            ev = rig.touch(i)
+            if ev.miss:
+                continue
+            T = ev.truth.T_ee_obj
+            args = (ev, T["poker"][None], T["tool"][None], 0.4, 8, 1e-3, 0.3, (0.05, 0.002))
+            tool = losses.joint_contact(*args, pairwise=True)
+            both = losses.joint_contact(*args, pairwise=True, normals="both")
+            assert float(both["L_J"]) <= float(tool["L_J"]) + 1e-9
+            assert float(both["L_J"]) < 10.0, (seed, i, float(both["L_J"]))
+            n += 1
+    assert n >= 2
+    with pytest.raises(ValueError, match="normals must be 'tool' or 'both'"):
+        losses.joint_contact(*args, normals="poker")
