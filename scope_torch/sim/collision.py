@@ -165,8 +165,6 @@ def any_point_in_primitives(
     return out
 
 
-
-
 def _distance_local(p: torch.Tensor, kind: torch.Tensor, size: torch.Tensor, shrink: float):
     """``(K, G)`` distance from points ``p (K, G, 3)`` (each in its primitive's frame) to the
     primitive ``kind (K,)``, ``size (K, 3)`` shrunk by ``shrink`` as :func:`_inside_local`
@@ -248,10 +246,13 @@ def collision_report(
     obj_b_points: torch.Tensor,
     table_top: float | None,
     clearance: float = 0.005,
+    obj_groups: tuple[torch.Tensor | None, torch.Tensor | None] | None = None,
 ) -> dict[str, torch.Tensor]:
     """``{reason: (B,) bool}`` collisions of two arms at ``q_a``, ``q_b (B, 7)`` holding objects
     whose surface points are ``obj_a_points``, ``obj_b_points (B, N, 3)`` (world). Reasons:
-    ``arm_arm``, ``object_arm`` (an object inside the other arm), ``table``."""
+    ``arm_arm``, ``object_arm`` (an object inside the other arm), ``table``. ``obj_groups``:
+    the objects' point groups for the cull (:func:`point_groups`; default: from the first
+    row's points, every call)."""
     B = q_b.shape[0]
     Ta = _place(geo_a, q_a)  # (B or 1, M_a, 4, 4): placed once when q_a is one configuration
     Tb = _place(geo_b, q_b)
@@ -265,7 +266,10 @@ def collision_report(
 
     arm_arm = hit(Sa, inv_b, ga, geo_b, -clearance) | hit(Sb, inv_a, gb, geo_a, -clearance)
     oa, ob = _shared(obj_a_points), _shared(obj_b_points)
-    obj_arm = hit(oa, inv_b, _groups(oa), geo_b, 0.0) | hit(ob, inv_a, _groups(ob), geo_a, 0.0)
+    g_oa, g_ob = obj_groups if obj_groups is not None else (None, None)
+    g_oa = _groups(oa) if g_oa is None else g_oa
+    g_ob = _groups(ob) if g_ob is None else g_ob
+    obj_arm = hit(oa, inv_b, g_oa, geo_b, 0.0) | hit(ob, inv_a, g_ob, geo_a, 0.0)
     out = {"arm_arm": arm_arm, "object_arm": obj_arm}
     if table_top is not None:
         za = Sa[:, ~geo_a.ground[geo_a.sample_prim]][..., 2].amin(-1).expand(B)

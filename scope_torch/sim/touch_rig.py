@@ -378,7 +378,8 @@ class TouchRig:
 
     def _realise(self, prop: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The proposals that a robot can execute as intended (nominal grasps): ``(ok (B,),
-        paths (B, P, 4, 4), q (B, P, 7))``; the checks run cheapest first, on survivors."""
+        paths (B, P, 4, 4), q (B, P, 7))``; the checks run cheapest first, on survivors
+        (the approach, the keep-out, the nominal stroke's contact, IK, the whole arms)."""
         ctx, cfg, st = self._ctx, self.config, self.stats
         paths, s_target = self._paths(prop)
         B, P = paths.shape[:2]
@@ -394,24 +395,7 @@ class TouchRig:
         ok &= good
         T_pe_po = self.poker.T_ee_obj_nominal.to(torch.float64)
         T_te_to = self.tool.T_ee_obj_nominal.to(torch.float64)
-        # 2. the nominal stroke's first contact is the intended one
-        sel = torch.nonzero(ok)[:, 0]
-        if len(sel):
-            sc = stroke_contact(
-                self.poker,
-                self.tool,
-                paths[sel],
-                T_pe_po,
-                self.T_world_ee_tool,
-                T_te_to,
-                substeps=2,
-            )
-            c_te = geo.transform_points(T_te_to, sc.contact_tool[:, None])[:, 0]
-            good = sc.hit & ((c_te - prop["target"][sel]).norm(dim=-1) <= cfg.target_tol)
-            good &= (sc.contact_poker - prop["aim"][sel]).norm(dim=-1) <= cfg.target_tol
-            st["rejected_not_intended_contact"] += int((~good).sum())
-            ok[sel] = good
-        # 3. the nominal objects stay clear of the other hand's hardware over the stroke
+        # 2. the nominal objects stay clear of the other hand's hardware over the stroke
         sel = torch.nonzero(ok)[:, 0]
         if len(sel):
             S = len(sel)
@@ -433,6 +417,24 @@ class TouchRig:
             hit = hit.reshape(S, P).any(-1)
             st["rejected_gripper"] += int(hit.sum())
             ok[sel] = ~hit
+        # 3. the nominal stroke's first contact is the intended one (the contact search
+        # is the dearest test of the three: on the survivors of the keep-out)
+        sel = torch.nonzero(ok)[:, 0]
+        if len(sel):
+            sc = stroke_contact(
+                self.poker,
+                self.tool,
+                paths[sel],
+                T_pe_po,
+                self.T_world_ee_tool,
+                T_te_to,
+                substeps=2,
+            )
+            c_te = geo.transform_points(T_te_to, sc.contact_tool[:, None])[:, 0]
+            good = sc.hit & ((c_te - prop["target"][sel]).norm(dim=-1) <= cfg.target_tol)
+            good &= (sc.contact_poker - prop["aim"][sel]).norm(dim=-1) <= cfg.target_tol
+            st["rejected_not_intended_contact"] += int((~good).sum())
+            ok[sel] = good
         # 4. IK at the target (home and random starts from the arm stream), then along the path
         # from that solution; joints continuous along the stroke
         sel = torch.nonzero(ok)[:, 0]
@@ -478,6 +480,7 @@ class TouchRig:
                 pk.reshape(n, -1, 3),
                 ctx.table_top,
                 cfg.sim.arm_clearance,
+                obj_groups=self._object_groups(),
             )
             bad = torch.zeros(n, dtype=torch.bool)
             for v in rep.values():
@@ -499,6 +502,13 @@ class TouchRig:
             }
             self._ko_pts = (pts, {k: point_groups(v, 0.015) for k, v in pts.items()})
         return self._ko_pts
+
+    def _object_groups(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The 2 cm groups of the tool's and the poker's surface samples (built once)."""
+        if not hasattr(self, "_obj_groups"):
+            ctx = self._ctx
+            self._obj_groups = (point_groups(ctx.tool_pts), point_groups(ctx.poker_pts))
+        return self._obj_groups
 
     def _rand_q(self, m: int, k: int) -> torch.Tensor:
         return torch.rand(m, k, 7, generator=self._g_arm_ik, dtype=torch.float64)
