@@ -195,3 +195,42 @@ def test_train_prior_events_on_ray_are_the_serial_ones(local_ray, tmp_path):
             assert torch.equal(ea.truth.T_ee_obj[arm], eb.truth.T_ee_obj[arm])
         assert ea.info["seed"] == eb.info["seed"]
     assert a["val_nll"] == pytest.approx(b["val_nll"], rel=1e-9)
+
+
+def test_ablation_and_refine_chunks_merge_to_the_statistics_of_their_trials():
+    # in chunks here (no Ray): each merged row against its own per-trial values; E_agg is
+    # linear in the column means, so the row's E_agg is the mean of the per-trial E_agg
+    from scope_torch.experiments import ablation, refine
+    from scope_torch.experiments.scope_rows import COLUMNS
+
+    kw = dict(trials=3, seed=2, n_os=1, n_opp=3, n_clp=5)
+    res, failed = cluster.chunked(ablation.run, kw, address=None, chunk=2, merge=ablation.merge)
+    assert failed == [] and res["trials"] == 3 and res["chunking"]["chunks"] == [[0, 2], [2, 1]]
+    for row in res["rows"]:
+        for c in COLUMNS:
+            v = np.array(row["per_trial"][c])
+            assert len(v) == 3
+            assert row[c]["mean"] == pytest.approx(v.mean(), rel=1e-12)
+            assert row[c]["std"] == pytest.approx(v.std(ddof=1), rel=1e-12)
+        assert row["e_agg"] == pytest.approx(np.mean(row["e_agg_per_trial"]), rel=1e-9)
+    # refine's rows have no per-trial columns: pooled from the chunks' means and stds
+    res, _ = cluster.chunked(refine.run, kw, address=None, chunk=2, merge=refine.merge)
+    for name in ("base", "refined"):
+        row = res[name]
+        assert len(row["e_agg_per_trial"]) == 3 and row["trials"] == 3
+        assert row["e_agg"] == pytest.approx(np.mean(row["e_agg_per_trial"]), rel=1e-9)
+    assert res["e_agg_ratio"] == pytest.approx(res["refined"]["e_agg"] / res["base"]["e_agg"])
+
+
+def test_robot_cpf_chunks_merge_to_the_statistics_of_their_trials():
+    from scope_torch.experiments import robot_cpf
+
+    kw = dict(trials=3, seed=4, measurement="sample")
+    res, _ = cluster.chunked(robot_cpf.run, kw, address=None, chunk=2, merge=robot_cpf.merge)
+    per = res["per_trial"]
+    v = np.array([p["mean_error_cm"] for p in per])
+    assert res["trials"] == 3 and len(per) == 3
+    assert res["mean_error_cm"] == pytest.approx(v.mean(), rel=1e-12)
+    assert res["std_error_cm"] == pytest.approx(v.std(ddof=1), rel=1e-12)
+    assert res["link_accuracy"] == pytest.approx(np.mean([p["map_link"] == p["link"] for p in per]))
+    assert sum(d["trials"] for d in res["per_link_detail"].values()) == 3
