@@ -72,7 +72,7 @@ import torch
 
 from . import geometry as geo
 from .robot.surfaces import primitive_sdf, sample_primitive_surface
-from .stroke import axis_angle, stroke_contact
+from .stroke import axis_angle, line_contact
 
 __all__ = [
     "PlanConfig",
@@ -191,7 +191,8 @@ class PlanConfig:
     """Options of :func:`plan_touches` (SI units, angles in radians; see the module doc)."""
 
     proposals: int = 256
-    shortlist: int = 2
+    pool: float = 3.0
+    shortlist: float = 1.5
     path_poses: int = 10
     standoff_min: float = 0.02
     standoff_max: float = 0.05
@@ -211,6 +212,7 @@ class PlanConfig:
     max_joint_step: float = 0.15
     limit_margin: float = 1e-3
     ik_iters: int = 60
+    ik_tol: float = 1e-7
     spread: float = 0.015
     predict_points: tuple[int, int] = (150, 300)
     wide_draws: int = 16
@@ -219,13 +221,26 @@ class PlanConfig:
     wide_scale: float = 2.0
     wide_share: float = 0.5
     target_tol: float = 0.003
+    predict_step: float = 0.004
     rig: str | None = None
 
     def __post_init__(self) -> None:
-        for name in ("proposals", "shortlist", "path_poses", "ik_iters"):
+        for name in ("proposals", "path_poses", "ik_iters"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"PlanConfig.{name} must be an integer >= 1, got {v!r}")
+        for name in ("pool", "shortlist"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 1:
+                raise ValueError(f"PlanConfig.{name} must be a number >= 1 (x k), got {v!r}")
+        if self.shortlist > self.pool:
+            raise ValueError(
+                f"PlanConfig: need shortlist <= pool, got {self.shortlist} > {self.pool}"
+            )
+        if not (isinstance(self.ik_tol, (int, float)) and 0 < self.ik_tol <= 1e-4):
+            raise ValueError(
+                f"PlanConfig.ik_tol must be in (0, 1e-4] (m and rad), got {self.ik_tol!r}"
+            )
         if self.path_poses < 2:
             raise ValueError(f"PlanConfig.path_poses must be >= 2, got {self.path_poses}")
         for name in (
@@ -237,6 +252,7 @@ class PlanConfig:
             "arm_clearance",
             "edge_margin",
             "spread",
+            "predict_step",
         ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
@@ -302,6 +318,13 @@ class _ArmShape:
         self.box_link = torch.cat(box_link) if box_link else torch.zeros(0, dtype=torch.long)
         self.box_pts = torch.cat(box_pts) if box_pts else torch.zeros(0, 3, dtype=torch.float64)
         self.box_prims = box_prims
+        # the box samples grouped by box (each group rigid with its link): for the cull
+        gid = (
+            torch.cat([torch.full((len(p),), i, dtype=torch.long) for i, p in enumerate(box_pts)])
+            if box_pts
+            else torch.zeros(0, dtype=torch.long)
+        )
+        self.box_groups = _groups_by_id(self.box_pts, gid)
         # the hand's hardware: links whose pose in E does not depend on the joints
         qs = torch.stack((self.q_home, (robot.lower + robot.upper).double() / 2))
         poses = robot.link_poses(qs, width=self.width)
@@ -311,6 +334,11 @@ class _ArmShape:
             T_el = geo.invert(T_be) @ poses[link]
             if float((T_el[0] - T_el[1]).abs().amax()) < 1e-9:
                 self.hand.append((kind, par, geo.invert(T_el[0] @ T_lp)))  # E -> primitive
+        # each hardware primitive's bounding sphere in E (the keep-out's cull)
+        self.hand_spheres = [
+            (-(T[:3, :3].T @ T[:3, 3]), _bounding_radius(kind, par)) for kind, par, T in self.hand
+        ]
+        self.box_spheres = [_bounding_radius("box", par) for _, par, _ in self.box_prims]
 
     def place(self, q: torch.Tensor) -> dict[str, torch.Tensor]:
         """The arm at joints ``q (N, 7)``: segments ``a, b (N, G, 3)``, box samples ``(N, Q,
@@ -333,6 +361,44 @@ class _ArmShape:
             out = torch.minimum(out, primitive_sdf("box", par, xl))
         return out
 
+    def hand_near(self, x_ee: torch.Tensor, groups: _Groups, margin: float) -> torch.Tensor:
+        """``(R,)`` bool: some point of the rigid sets ``x_ee (R, N, 3)`` (the arm's E frame,
+        grouped by ``groups``) lies within ``margin`` of its hand's hardware (signed distance
+        ``<= margin``): :meth:`hand_sdf`'s answer, evaluated only for the (row, group,
+        primitive) triples whose bounding spheres meet."""
+        bad = torch.zeros(x_ee.shape[0], dtype=torch.bool)
+        gc = groups.centres(x_ee)  # (R, G, 3)
+        for (kind, par, T_pe), (o, rho) in zip(self.hand, self.hand_spheres, strict=True):
+            near = (gc - o).norm(dim=-1) < groups.radii + rho + margin + 1e-9
+            r, g = torch.nonzero(near, as_tuple=True)
+            if len(r) == 0:
+                continue
+            p = groups.gather(x_ee, r, g)  # (n, L, 3)
+            d = primitive_sdf(kind, par, p @ T_pe[:3, :3].T + T_pe[:3, 3])
+            hit = ((d <= margin) & groups.valid[g]).any(-1)
+            bad[r[hit]] = True
+        return bad
+
+    def boxes_contain(self, x: torch.Tensor, groups: _Groups, placed: dict) -> torch.Tensor:
+        """``(R,)`` bool: some point of the rigid sets ``x (R, N, 3)`` (world) lies inside one
+        of the arm's boxes placed as ``placed`` (rows of ``placed`` match ``x``, or one
+        placement for all): :meth:`box_sdf` ``< 0``, culled by bounding spheres."""
+        bad = torch.zeros(x.shape[0], dtype=torch.bool)
+        gc = groups.centres(x)
+        for (li, par, T_pl), rho in zip(self.box_prims, self.box_spheres, strict=True):
+            T = T_pl @ geo.invert(placed["T_link"][:, li])  # (R or 1, 4, 4) world -> box
+            o = placed["T_link"][:, li] @ geo.invert(T_pl)  # box -> world
+            near = (gc - o[:, None, :3, 3]).norm(dim=-1) < groups.radii + rho + 1e-9
+            r, g = torch.nonzero(near, as_tuple=True)
+            if len(r) == 0:
+                continue
+            p = groups.gather(x, r, g)
+            Tr = T[r if T.shape[0] > 1 else torch.zeros_like(r)]
+            xl = p @ Tr[:, :3, :3].transpose(-1, -2) + Tr[:, None, :3, 3]
+            hit = ((primitive_sdf("box", par, xl) < 0) & groups.valid[g]).any(-1)
+            bad[r[hit]] = True
+        return bad
+
     def hand_sdf(self, x_ee: torch.Tensor) -> torch.Tensor:
         """``(...)`` smallest signed distance of points ``x_ee (..., 3)`` (the arm's E frame)
         to its hand's hardware."""
@@ -341,6 +407,79 @@ class _ArmShape:
             xl = x_ee @ T_pe[:3, :3].T + T_pe[:3, 3]
             out = torch.minimum(out, primitive_sdf(kind, par, xl))
         return out
+
+
+def _bounding_radius(kind: str, par: dict[str, Any]) -> float:
+    """The radius of a primitive's bounding sphere about its origin."""
+    if kind == "box":
+        return 0.5 * math.sqrt(sum(float(v) ** 2 for v in par["size"]))
+    if kind == "cylinder":
+        return math.hypot(float(par["radius"]), float(par["length"]) / 2)
+    if kind == "capsule":
+        return float(par["radius"]) + float(par["length"]) / 2
+    return float(par["radius"])
+
+
+class _Groups:
+    """A rigid point set's partition into groups (indices ``idx (G, L)`` padded, ``valid``),
+    each with its bounding sphere's radius about the group's mean (rigid motions keep it):
+    the culls test a group's sphere before its points."""
+
+    def __init__(self, points: torch.Tensor, gid: torch.Tensor):
+        G = int(gid.max()) + 1 if gid.numel() else 0
+        counts = torch.bincount(gid, minlength=G)
+        order = torch.argsort(gid, stable=True)
+        rank = torch.arange(gid.numel()) - (torch.cumsum(counts, 0) - counts)[gid[order]]
+        L = int(counts.max()) if G else 0
+        self.idx = torch.zeros(G, L, dtype=torch.long)
+        self.valid = torch.zeros(G, L, dtype=torch.bool)
+        self.idx[gid[order], rank] = order
+        self.valid[gid[order], rank] = True
+        self.w = self.valid.to(points.dtype) / counts.clamp_min(1).to(points.dtype)[:, None]
+        c = self.centres(points[None])[0]
+        d = (points[self.idx] - c[:, None]).norm(dim=-1)
+        d = torch.where(self.valid, d, torch.zeros_like(d))
+        self.radii = (d.amax(-1) if L else torch.zeros(G, dtype=d.dtype)) + 1e-9  # (G,)
+
+    def centres(self, x: torch.Tensor) -> torch.Tensor:
+        """``(R, G, 3)`` the groups' centres in the placed sets ``x (R, N, 3)``."""
+        return torch.einsum("gl,rgli->rgi", self.w.to(x.dtype), x[:, self.idx])
+
+    def gather(self, x: torch.Tensor, r: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """``(n, L, 3)`` the points of groups ``g`` in rows ``r`` of ``x (R, N, 3)``."""
+        return x[r[:, None], self.idx[g]]
+
+
+def _groups_by_id(points: torch.Tensor, gid: torch.Tensor) -> _Groups:
+    return _Groups(points, gid)
+
+
+def _cell_groups(points: torch.Tensor, cell: float = 0.02) -> _Groups:
+    """Groups of ``points (N, 3)`` (one object's samples, its own frame) by cubic cells."""
+    key = torch.floor(points.double() / cell).long()
+    _, gid = torch.unique(key, dim=0, return_inverse=True)
+    return _Groups(points.double(), gid)
+
+
+def _near_segments(
+    x: torch.Tensor, groups: _Groups, a: torch.Tensor, b: torch.Tensor, rad: torch.Tensor
+) -> torch.Tensor:
+    """``(R,)`` bool: some point of the rigid sets ``x (R, N, 3)`` is closer than ``rad (H,)``
+    to one of the segments ``a, b (R, H, 3)`` (:func:`_point_segment`'s answer), testing the
+    points only of the (row, group, segment) triples whose group sphere comes that close."""
+    bad = torch.zeros(x.shape[0], dtype=torch.bool)
+    if x.shape[1] == 0 or a.shape[1] == 0:
+        return bad
+    gc = groups.centres(x)
+    near = _point_segment(gc, a, b) < groups.radii[:, None] + rad  # (R, G, H)
+    r, g, h = torch.nonzero(near, as_tuple=True)
+    if len(r) == 0:
+        return bad
+    p = groups.gather(x, r, g)  # (n, L, 3)
+    d = _point_segment(p, a[r, h][:, None], b[r, h][:, None])[..., 0]  # (n, L)
+    hit = ((d < rad[h][:, None]) & groups.valid[g]).any(-1)
+    bad[r[hit]] = True
+    return bad
 
 
 def _point_segment(x: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -456,6 +595,17 @@ def _poker_geometry(poker: Any) -> dict[str, torch.Tensor]:
         return {"axis": axis, "apex": pts[i], "region": pts[reg], "u0": x / x.norm()}
 
     return _cached(poker, ("plan_poker_geometry",), build)
+
+
+def _point_set(obj: Any, stride: int) -> tuple[torch.Tensor, _Groups]:
+    """Every ``stride``-th surface sample of ``obj`` (float64, its frame) and their 2 cm
+    groups for the culled checks. Cached on the model."""
+
+    def build() -> tuple[torch.Tensor, _Groups]:
+        p = obj.surface_points.detach().to(torch.float64)[::stride]
+        return p, _cell_groups(p)
+
+    return _cached(obj, ("plan_point_set", int(stride)), build)
 
 
 def _shaft_radius(g: dict[str, torch.Tensor], offset: torch.Tensor) -> torch.Tensor:
@@ -605,7 +755,14 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     )
     arm_t, arm_p = rig["arms"]["tool"], rig["arms"]["poker"]
     gen = torch.Generator().manual_seed(seed)
-    stats: dict[str, int] = {}
+    stats: dict[str, Any] = {}
+    stage_s: dict[str, float] = {}
+    t_last = [time.perf_counter()]
+
+    def lap(name: str) -> None:  # wall time of each stage (info["stage_s"])
+        t = time.perf_counter()
+        stage_s[name] = t - t_last[0]
+        t_last[0] = t
 
     def bt(x: torch.Tensor, tail: int) -> torch.Tensor:  # (B, ...) view of a (*batch, ...)
         return x.to(f64).reshape(B, *x.shape[x.dim() - tail :])
@@ -682,31 +839,35 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     T_w_po = geo.make_transform(R_po, tgt_w - (R_po @ aim[..., None])[..., 0])
     T_w_pe0 = T_w_po @ geo.invert(T_po_m)[:, None]  # hand pose at the target (B, M, 4, 4)
 
+    lap("proposals")
+
     def shift(T: torch.Tensor, d: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         out = T.clone()
         out[..., :3, 3] = out[..., :3, 3] + s[..., None] * d
         return out
 
-    # ---- 2. cheap checks ------------------------------------------------------------------
+    # ---- 2. cheap checks on every proposal ----------------------------------------------------
     z = T_w_pe0[..., :3, 2]
     u = _unit(T_w_pe0[..., :3, 3] - rig["shoulder"]["poker"])
     ok = (z * u).sum(-1) >= math.cos(cfg.approach_cone)
     stats["proposals"] = B * M
     stats["rejected_approach"] = int((~ok).sum())
-    pk_sub = poker.surface_points.to(f64)[::6]
-    tl_sub = tool.surface_points.to(f64)[::4]
+    pk_sub, pk_g = _point_set(poker, 6)
+    tl_sub, tl_g = _point_set(tool, 4)
     T_te_w = geo.invert(T_w_te)[:, None]
     clear = torch.ones_like(ok)
+    km = cfg.keepout_margin
     for s in (-cfg.standoff_max, 0.0):  # a guarded stroke stops at the first contact
         T_pe = shift(T_w_pe0, d_w, torch.full_like(tilt, s))
         x_te = geo.transform_points(T_te_w @ T_pe @ T_po_m[:, None], pk_sub)  # (B, M, S, 3)
-        clear &= (arm_t.hand_sdf(x_te) > cfg.keepout_margin).all(-1)
+        clear &= ~arm_t.hand_near(x_te.reshape(B * M, -1, 3), pk_g, km).reshape(B, M)
         x_pe = geo.transform_points(geo.invert(T_pe) @ T_w_to[:, None], tl_sub)
-        clear &= (arm_p.hand_sdf(x_pe) > cfg.keepout_margin).all(-1)
+        clear &= ~arm_p.hand_near(x_pe.reshape(B * M, -1, 3), tl_g, km).reshape(B, M)
     stats["rejected_keepout_mean"] = int((ok & ~clear).sum())
     ok &= clear
+    lap("cheap_checks")
 
-    # ---- 3. preliminary score, shortlist -----------------------------------------------------
+    # ---- 3. preliminary score, a pool: IK at the target, the mean's first contact ----------
     prev_c, prev_R, prev_ok = _earlier(result, B, T_to_m, T_po_m, poker, tool)
     spread_c = _min_dist(tgt_o, prev_c, prev_ok)  # (B, M) m, inf if none
     R_hand = T_w_pe0[..., :3, :3]
@@ -721,29 +882,100 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
         + 0.3 * torch.rand(B, M, generator=gen, dtype=f64)
     )
     score0 = torch.where(ok, score0, torch.full_like(score0, -math.inf))
-    S = min(M, cfg.shortlist * K)
-    top = score0.topk(S, dim=-1).indices  # (B, S)
+    S1 = min(M, max(K, math.ceil(cfg.pool * K)))
+    top = score0.topk(S1, dim=-1).indices  # (B, S1)
     alive = torch.gather(ok, 1, top)
 
-    def pick(x: torch.Tensor) -> torch.Tensor:
-        idx = top.reshape(B, S, *([1] * (x.dim() - 2))).expand(B, S, *x.shape[2:])
+    def pick(x: torch.Tensor, idx_: torch.Tensor) -> torch.Tensor:
+        n_ = idx_.shape[1]
+        idx = idx_.reshape(B, n_, *([1] * (x.dim() - 2))).expand(B, n_, *x.shape[2:])
         return torch.gather(x, 1, idx)
 
-    d_w, T_w_pe0, tgt_o, tgt_w, nrm_o = map(pick, (d_w, T_w_pe0, tgt_o, tgt_w, nrm_o))
-    shaft, off, aim, axis_w = map(pick, (shaft, off, aim, axis_w))
-    score0, spread_c = pick(score0), pick(spread_c)
-
-    # ---- 4. the belief's prediction on a long stroke --------------------------------------
-    Pl = 2 + int(math.ceil((cfg.standoff_max + cfg.travel_max) / 0.004))
-    sl = torch.linspace(-cfg.standoff_max, cfg.travel_max, Pl, dtype=f64)
-    long = T_w_pe0[:, :, None].expand(B, S, Pl, 4, 4).clone()
-    long[..., :3, 3] = long[..., :3, 3] + sl[:, None] * d_w[:, :, None]
+    names = ("d_w", "T_w_pe0", "tgt_o", "nrm_o", "shaft", "off", "aim", "axis_w", "score0")
+    vals = (d_w, T_w_pe0, tgt_o, nrm_o, shaft, off, aim, axis_w, score0)
+    cand = dict(zip(names, vals, strict=True))
+    cand = {k_: pick(v, top) for k_, v in cand.items()}
+    # IK at the target: from the poking arm's joints at the latest touch; from home where that
+    # fails (the fused DLS kernel; rows stop on convergence)
+    robot = arm_p.robot
+    lo_q = robot.lower.to(f64) + cfg.limit_margin
+    hi_q = robot.upper.to(f64) - cfg.limit_margin
+    T_bw = geo.invert(arm_p.T_wb)
+    T_t = (T_bw @ cand["T_w_pe0"]).reshape(-1, 4, 4)
+    q_t, c_t = robot.inverse_kinematics(
+        T_t,
+        q0=q_pk[:, None].expand(B, S1, 7).reshape(-1, 7),
+        n_restarts=0,
+        tol=cfg.ik_tol,
+        max_iter=cfg.ik_iters,
+    )
+    c_t &= ((q_t > lo_q) & (q_t < hi_q)).all(-1)
+    again = torch.nonzero(~c_t & alive.reshape(-1)).flatten()
+    if len(again):
+        q_h, c_h = robot.inverse_kinematics(
+            T_t[again],
+            q0=arm_p.q_home.expand(len(again), 7),
+            n_restarts=0,
+            tol=cfg.ik_tol,
+            max_iter=cfg.ik_iters,
+        )
+        c_h &= ((q_h > lo_q) & (q_h < hi_q)).all(-1)
+        q_t[again] = torch.where(c_h[:, None], q_h, q_t[again])
+        c_t[again] = c_h
+    q_t, c_t = q_t.reshape(B, S1, 7), c_t.reshape(B, S1)
+    stats["rejected_ik"] = int((alive & ~c_t).sum())
+    alive &= c_t
+    lap("ik_target")
+    # the mean's first contact on a long stroke must be the target (within target_tol)
+    span = cfg.standoff_max + cfg.travel_max
     f32 = torch.float32
     npk, ntl = cfg.predict_points
     from .active import _reverse_margin, _subset
 
-    # the prediction's poses: the kept pairs, draws of a widened belief about the mean (the
-    # kept pairs can be far narrower than the error, above all after one touch), the mean
+    stroke_kw = {
+        "step": cfg.predict_step,
+        "n_bisect": 5,
+        "poker_points": _subset(poker.surface_points, npk, f32),
+        "tool_points": _subset(tool.surface_points, ntl, f32),
+        "indexed_detail": True,
+        "reverse_margin": _reverse_margin(poker, tool, npk),
+    }
+
+    def ends(T0: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        a_ = shift(T0, d, torch.full(T0.shape[:-2], -cfg.standoff_max, dtype=f64))
+        return a_.to(f32), shift(T0, d, torch.full(T0.shape[:-2], cfg.travel_max, dtype=f64)).to(
+            f32
+        )
+
+    sc_m = line_contact(
+        poker,
+        tool,
+        *ends(cand["T_w_pe0"], cand["d_w"]),  # (B, S1, 4, 4)
+        T_po_m[:, None].to(f32),
+        T_w_te[:, None].to(f32),
+        T_to_m[:, None].to(f32),
+        **stroke_kw,
+    )
+    intended = sc_m.hit & (
+        (sc_m.contact_tool.to(f64) - cand["tgt_o"]).norm(dim=-1) <= cfg.target_tol
+    )
+    stats["rejected_mean_contact"] = int((alive & ~intended).sum())
+    alive &= intended
+    lap("mean_contact")
+
+    # ---- 4. the shortlist: the belief's prediction on the long stroke ----------------------
+    S = min(S1, max(K, math.ceil(cfg.shortlist * K)))
+    sc0 = torch.where(alive, cand["score0"], torch.full_like(cand["score0"], -math.inf))
+    top2 = sc0.topk(S, dim=-1).indices  # (B, S)
+    alive = torch.gather(alive, 1, top2)
+    cand = {k_: pick(v, top2) for k_, v in cand.items()}
+    q_t = pick(q_t, top2)
+    d_w, T_w_pe0, tgt_o, nrm_o = cand["d_w"], cand["T_w_pe0"], cand["tgt_o"], cand["nrm_o"]
+    shaft, off, aim, axis_w, score0 = (cand[k_] for k_ in names[4:])
+    stats["pool"], stats["shortlist"] = S1, S
+
+    # the prediction's poses: the kept pairs and draws of a widened belief about the mean (the
+    # kept pairs can be far narrower than the error, above all after one touch)
     W = cfg.wide_draws
     n_keep = T_po_n.shape[1]
     xzt_m = {k_: v.to(f64).reshape(B, 3) for k_, v in result.estimate_xzt().items()}
@@ -759,45 +991,31 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     for k_ in ("poker", "tool"):  # two objects, not a loop over proposals
         z_ = torch.randn(B, W, 3, generator=gen, dtype=f64)
         xw = xzt_m[k_][:, None] + torch.maximum(cfg.wide_scale * sd[k_], floor)[:, None] * z_
-        xw = torch.cat((xw, xzt_m[k_][:, None]), 1)  # the mean last
         wide[k_] = geo.se2_to_matrix(xw) @ result.nominal[k_].to(f64)
-    T_po_x = torch.cat((T_po_n, wide["poker"]), 1)  # (B, n + W + 1, 4, 4)
+    T_po_x = torch.cat((T_po_n, wide["poker"]), 1)  # (B, n + W, 4, 4)
     T_to_x = torch.cat((T_to_n, wide["tool"]), 1)
-    w_x = torch.cat(
-        (
-            (1 - cfg.wide_share) * w_n,
-            torch.full((B, W), cfg.wide_share / max(W, 1), dtype=f64),
-            torch.zeros(B, 1, dtype=f64),
-        ),
-        1,
-    )
-    if W == 0:
-        w_x = torch.cat((w_n, torch.zeros(B, 1, dtype=f64)), 1)
+    if W:
+        w_x = torch.cat(
+            ((1 - cfg.wide_share) * w_n, torch.full((B, W), cfg.wide_share / W, dtype=f64)), 1
+        )
+    else:
+        w_x = w_n
     nx = T_po_x.shape[1]
-    sc = stroke_contact(
+    a_, e_ = ends(T_w_pe0, d_w)
+    sc = line_contact(
         poker,
         tool,
-        long[:, :, None].to(f32),  # (B, S, 1, Pl, 4, 4)
+        a_[:, :, None],  # (B, S, 1, 4, 4)
+        e_[:, :, None],
         T_po_x[:, None].to(f32),  # (B, 1, nx, 4, 4)
         T_w_te[:, None, None].to(f32),
         T_to_x[:, None].to(f32),
-        substeps=1,
-        n_bisect=5,
-        poker_points=_subset(poker.surface_points, npk, f32),
-        tool_points=_subset(tool.surface_points, ntl, f32),
-        indexed_detail=True,
-        reverse_margin=_reverse_margin(poker, tool, npk),
+        **stroke_kw,
     )
-    hit_x = sc.hit  # (B, S, nx)
-    ct_x = sc.contact_tool.to(f64)
-    # the mean's first contact is the intended one (on the target, within target_tol)
-    intended = hit_x[..., -1] & ((ct_x[..., -1, :] - tgt_o).norm(dim=-1) <= cfg.target_tol)
-    hit = hit_x[..., :-1]
-    dist = -cfg.standoff_max + sc.s[..., :-1].to(f64) / (Pl - 1) * (
-        cfg.standoff_max + cfg.travel_max
-    )
-    at_start = hit & (sc.s[..., :-1] <= 0)
-    w_p = w_x[:, None, :-1]
+    hit = sc.hit  # (B, S, nx)
+    dist = -cfg.standoff_max + sc.s.to(f64) * span
+    at_start = hit & (sc.s <= 0)
+    w_p = w_x[:, None]
     p_hit = (w_p * hit.to(f64)).sum(-1)
     inf = torch.full_like(dist, math.inf)
     d_first = torch.where(hit, dist, inf).amin(-1)
@@ -807,24 +1025,26 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     ).clamp(max=cfg.standoff_max)
     travel = (d_last + cfg.travel_margin).clamp(min=cfg.travel_margin, max=cfg.travel_max)
     travel = torch.where(p_hit > 0, travel, torch.full_like(travel, cfg.travel_max))
-    # predicted contacts on the target's face, clear of its edges, under every pair
-    ct = ct_x[..., :-1, :]  # (B, S, nx - 1, 3) tool object frame of pose i
+    # predicted contacts on the target's face, clear of its edges, under every pose
+    ct = sc.contact_tool.to(f64)  # (B, S, nx, 3) tool object frame of pose i
     nt = _unit(
         (
-            sc.normal[..., :-1, :].to(f64)[..., None, :]
+            sc.normal.to(f64)[..., None, :]
             @ T_w_te[:, None, None, :3, :3]
-            @ T_to_x[:, None, :-1, :3, :3]
+            @ T_to_x[:, None, :, :3, :3]
         )[..., 0, :]
     )  # object frame
     j = torch.cdist(ct.reshape(B, -1, 3), pts[None].expand(B, -1, -1)).argmin(-1)
-    e_pred = e_dist[j].reshape(B, S, nx - 1)
+    e_pred = e_dist[j].reshape(B, S, nx)
     same = (nt * nrm_o[:, :, None]).sum(-1) >= math.cos(cfg.edge_angle)
     face_ok = hit & same & (e_pred >= cfg.edge_margin)
     face = (w_p * face_ok.to(f64)).sum(-1) / p_hit.clamp_min(1e-12)
     edge_share = (w_p * (hit & ~face_ok).to(f64)).sum(-1)
     score = score0 + 3.0 * p_hit + 2.0 * face - 3.0 * edge_share
-    alive &= ~at_start.any(-1) & (p_hit > 0) & intended
-    stats["rejected_prediction"] = int((torch.gather(ok, 1, top) & ~alive).sum())
+    bad_pred = at_start.any(-1) | (p_hit <= 0)
+    stats["rejected_prediction"] = int((alive & bad_pred).sum())
+    alive &= ~bad_pred
+    lap("prediction")
 
     # ---- 5. realisation: paths, IK, keep-out under every pair, collisions ---------------------
     P = cfg.path_poses
@@ -833,46 +1053,27 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     path = T_w_pe0[:, :, None].expand(B, S, P, 4, 4).clone()
     path[..., :3, 3] = path[..., :3, 3] + s_path[..., None] * d_w[:, :, None]
     s_target = (P - 1) * standoff / (standoff + travel)
-    robot = arm_p.robot
-    T_b = geo.invert(arm_p.T_wb) @ path  # base frame
     j0 = s_target.round().long().clamp(0, P - 1)
-    T_t = torch.gather(T_b, 2, j0[..., None, None, None].expand(B, S, 1, 4, 4))[:, :, 0]
-    starts = torch.stack((q_pk, arm_p.q_home.expand(B, 7)), 1)  # (B, 2, 7)
-    q0, c0 = robot.inverse_kinematics(
-        T_t[:, :, None].expand(B, S, 2, 4, 4).reshape(-1, 4, 4),
-        q0=starts[:, None].expand(B, S, 2, 7).reshape(-1, 7),
-        n_restarts=0,
-        tol=1e-6,
-        max_iter=cfg.ik_iters,
-    )
-    lo_q = robot.lower.to(f64) + cfg.limit_margin
-    hi_q = robot.upper.to(f64) - cfg.limit_margin
-    q0 = q0.reshape(B, S, 2, 7)
-    c0 = c0.reshape(B, S, 2) & ((q0 > lo_q) & (q0 < hi_q)).all(-1)
-    dq = (q0 - q_pk[:, None, None]).norm(dim=-1)
-    best = torch.where(c0, dq, torch.full_like(dq, math.inf)).argmin(-1)
-    q0 = torch.gather(q0, 2, best[..., None, None].expand(B, S, 1, 7))[:, :, 0]
-    ok_ik = c0.any(-1)
+    # every stroke pose from the target's joints (a few cm away: a few DLS steps)
     qp, cp = robot.inverse_kinematics(
-        T_b.reshape(-1, 4, 4),
-        q0=q0[:, :, None].expand(B, S, P, 7).reshape(-1, 7),
+        (T_bw @ path).reshape(-1, 4, 4),
+        q0=q_t[:, :, None].expand(B, S, P, 7).reshape(-1, 7),
         n_restarts=0,
-        tol=1e-7,
+        tol=cfg.ik_tol,
         max_iter=cfg.ik_iters,
     )
     qp = qp.reshape(B, S, P, 7).to(f64)
-    ok_ik &= cp.reshape(B, S, P).all(-1) & ((qp > lo_q) & (qp < hi_q)).all(-1).all(-1)
+    ok_ik = cp.reshape(B, S, P).all(-1) & ((qp > lo_q) & (qp < hi_q)).all(-1).all(-1)
     ok_ik &= (qp[:, :, 1:] - qp[:, :, :-1]).abs().amax((-1, -2)) <= cfg.max_joint_step
-    stats["rejected_ik"] = int((alive & ~ok_ik).sum())
+    stats["rejected_ik_path"] = int((alive & ~ok_ik).sum())
     alive &= ok_ik
+    lap("ik_path")
     # the poker under every kept pair clear of the holding hand's hardware, and the tool of
-    # the poking hand's, at the stroke's start, target and end
+    # the poking hand's: under kept pair i the stroke runs from its start to pair i's
+    # predicted stop (or, for a pair it misses, to its end)
     js = torch.stack((torch.zeros_like(j0), j0, torch.full_like(j0, P - 1)), -1)  # (B, S, 3)
     T_c = torch.gather(path, 2, js[..., None, None].expand(B, S, 3, 4, 4))  # (B, S, 3, 4, 4)
-    # under kept pair i the stroke runs from its start to pair i's predicted stop (or, for a
-    # pair it misses, to its end): the poker is checked at the start and at that stop
-    s_i = sc.s[..., :n_keep].to(f64) / (Pl - 1) * (cfg.standoff_max + cfg.travel_max)
-    s_i = s_i - cfg.standoff_max  # (B, S, n) distance past the target
+    s_i = dist[..., :n_keep]  # (B, S, n) distance past the target
     s_i = torch.where(hit[..., :n_keep], s_i, travel[..., None]).clamp(max=travel[..., None])
     T_stop = T_w_pe0[:, :, None].expand(B, S, n_keep, 4, 4).clone()
     T_stop[..., :3, 3] = T_stop[..., :3, 3] + s_i[..., None] * d_w[:, :, None]
@@ -880,39 +1081,34 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
         (T_c[:, :, :1].expand(B, S, n_keep, 4, 4)[:, :, None], T_stop[:, :, None]), 2
     )  # (B, S, 2, n, 4, 4)
     pk_in = T_te_w[:, :, None, None] @ T_chk @ T_po_n[:, None, None]
-    x_te = geo.transform_points(pk_in, pk_sub)  # (B, S, 3, n, Np, 3)
-    clear = (arm_t.hand_sdf(x_te) > cfg.keepout_margin).flatten(2).all(-1)
+    x_te = geo.transform_points(pk_in, pk_sub).reshape(-1, len(pk_sub), 3)
+    near = arm_t.hand_near(x_te, pk_g, km).reshape(B, S, -1).any(-1)
     tl_in = geo.invert(T_chk) @ T_w_te[:, None, None, None] @ T_to_n[:, None, None]
-    x_pe = geo.transform_points(tl_in, tl_sub)
-    clear &= (arm_p.hand_sdf(x_pe) > cfg.keepout_margin).flatten(2).all(-1)
-    stats["rejected_keepout_belief"] = int((alive & ~clear).sum())
-    alive &= clear
-    # whole arms at the three poses (the mean's objects): arm-arm, object-arm, table
-    qc = torch.gather(qp, 2, js[..., None].expand(B, S, 3, 7)).reshape(-1, 7)
-    A_p = arm_p.place(qc)
-    A_t = arm_t.place(q_tool)  # (B, ...): the holding arm does not move
-    A_t = {k_: v.repeat_interleave(S * 3, 0) for k_, v in A_t.items()}
+    x_pe = geo.transform_points(tl_in, tl_sub).reshape(-1, len(tl_sub), 3)
+    near |= arm_p.hand_near(x_pe, tl_g, km).reshape(B, S, -1).any(-1)
+    stats["rejected_keepout_belief"] = int((alive & near).sum())
+    alive &= ~near
+    lap("keepout_belief")
+    # whole arms at the three poses (the mean's objects): arm-arm, object-arm, table; the
+    # holding arm placed once per trial; point sets tested only where their groups' spheres
+    # come near a primitive
+    rb = torch.arange(B).repeat_interleave(S * 3)  # row -> trial
+    A_p = arm_p.place(torch.gather(qp, 2, js[..., None].expand(B, S, 3, 7)).reshape(-1, 7))
+    A_t1 = arm_t.place(q_tool)  # (B, ...): the holding arm does not move
+    A_t = {k_: v[rb] for k_, v in A_t1.items()}
     clr = cfg.arm_clearance
-    bad = (
-        (
-            _segment_segment(A_p["a"], A_p["b"], A_t["a"], A_t["b"])
-            < arm_p.seg_r[:, None] + arm_t.seg_r + clr
-        )
-        .flatten(1)
-        .any(-1)
-    )
-    bad |= (_point_segment(A_p["box"], A_t["a"], A_t["b"]) < arm_t.seg_r + clr).flatten(1).any(-1)
-    bad |= (_point_segment(A_t["box"], A_p["a"], A_p["b"]) < arm_p.seg_r + clr).flatten(1).any(-1)
-    pk_w = geo.transform_points(
-        (T_c.reshape(-1, 4, 4) @ T_po_m.repeat_interleave(S * 3, 0)),
-        poker.surface_points.to(f64)[::3],
-    )
-    tl_w = geo.transform_points(T_w_to, tool.surface_points.to(f64)[::3])  # (B, N, 3)
-    tl_w = tl_w.repeat_interleave(S * 3, 0)
-    bad |= (_point_segment(pk_w, A_t["a"], A_t["b"]) < arm_t.seg_r).flatten(1).any(-1)
-    bad |= (arm_t.box_sdf(pk_w, A_t) < 0).any(-1)
-    bad |= (_point_segment(tl_w, A_p["a"], A_p["b"]) < arm_p.seg_r).flatten(1).any(-1)
-    bad |= (arm_p.box_sdf(tl_w, A_p) < 0).any(-1)
+    seg_pt = arm_p.seg_r[:, None] + arm_t.seg_r + clr
+    bad = (_segment_segment(A_p["a"], A_p["b"], A_t["a"], A_t["b"]) < seg_pt).flatten(1).any(-1)
+    bad |= _near_segments(A_p["box"], arm_p.box_groups, A_t["a"], A_t["b"], arm_t.seg_r + clr)
+    bad |= _near_segments(A_t["box"], arm_t.box_groups, A_p["a"], A_p["b"], arm_p.seg_r + clr)
+    pk3, pk3_g = _point_set(poker, 3)
+    tl3, tl3_g = _point_set(tool, 3)
+    pk_w = geo.transform_points(T_c.reshape(-1, 4, 4) @ T_po_m[rb], pk3)  # (R3, N, 3)
+    tl_w = geo.transform_points(T_w_to, tl3)[rb]  # (R3, N, 3)
+    bad |= _near_segments(pk_w, pk3_g, A_t["a"], A_t["b"], arm_t.seg_r)
+    bad |= arm_t.boxes_contain(pk_w, pk3_g, A_t)
+    bad |= _near_segments(tl_w, tl3_g, A_p["a"], A_p["b"], arm_p.seg_r)
+    bad |= arm_p.boxes_contain(tl_w, tl3_g, A_p)
     top_z = rig["table_top"]
     if top_z is not None:
         for A, arm in ((A_p, arm_p), (A_t, arm_t)):
@@ -924,6 +1120,7 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     bad = bad.reshape(B, S, 3).any(-1)
     stats["rejected_collision"] = int((alive & bad).sum())
     alive &= ~bad
+    lap("collision")
 
     # ---- 6. choose k: greedy by score, spread over the tool ---------------------------------
     n_ok = alive.sum(-1)
@@ -948,6 +1145,8 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
         cur = torch.where(out_of[:, None], sc_live, cur)
     repeated = (K - n_ok).clamp_min(0)
     stats["realisable"] = int(n_ok.sum())
+    lap("choice")
+    stats["stage_s"] = stage_s
 
     def sel(x: torch.Tensor) -> torch.Tensor:
         idx = chosen.reshape(B, K, *([1] * (x.dim() - 2))).expand(B, K, *x.shape[2:])
@@ -973,6 +1172,7 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     out = []
     for b in range(B):  # packing per trial (views), after all the work
         info = dict(stats)
+        info["stage_s"] = dict(stage_s)
         info["repeated"] = int(repeated[b])
         out.append(
             TouchCandidates(

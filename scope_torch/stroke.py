@@ -28,7 +28,13 @@ import torch
 from . import geometry as geo
 from .losses import PointClusters, cached_clusters
 
-__all__ = ["StrokeContact", "stroke_contact", "interpolate_path", "push_direction"]
+__all__ = [
+    "StrokeContact",
+    "stroke_contact",
+    "line_contact",
+    "interpolate_path",
+    "push_direction",
+]
 
 
 @dataclass
@@ -151,20 +157,8 @@ class _Gap:
     def __call__(self, T_w_pe: torch.Tensor, detail: bool = False):
         """``T_w_pe (..., M, 4, 4)`` -> gap ``(..., M)`` (and the contact details)."""
         T_to_po = self.T_to_w[..., None, :, :] @ T_w_pe @ self.T_pe_po[..., None, :, :]
-        if not detail:  # the search: only the smallest gap per pose (a fused query on the CPU)
-            gap, _ = self.tool.min_sdf(T_to_po, self.pp, self.pp_clusters)
-            if not self.both:
-                return gap
-            if self.reverse_margin is None:
-                rev, _ = self.poker.min_sdf(geo.invert(T_to_po), self.tp, self.tp_clusters)
-                return torch.minimum(gap, rev)
-            # the reverse test only where it can change the hit: a forward gap above the
-            # margin means the surfaces are apart, so no tool sample is inside the poker
-            near = gap <= self.reverse_margin
-            rev, _ = self.poker.min_sdf(geo.invert(T_to_po[near]), self.tp, self.tp_clusters)
-            gap = gap.clone()
-            gap[near] = torch.minimum(gap[near], rev)
-            return gap
+        if not detail:
+            return self.search_gap(T_to_po)
         if self.indexed:
             return self._indexed_detail(T_to_po)
         pf = geo.transform_points(T_to_po, self.pp)  # (..., M, Np, 3) tool frame
@@ -198,6 +192,23 @@ class _Gap:
         n_r = -g_r / g_r.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         rev = (gap_r < gap_f)[..., None]
         return gap, torch.where(rev, c_r, c_f), torch.where(rev, n_r, n_f2), T_to_po
+
+    def search_gap(self, T_to_po: torch.Tensor) -> torch.Tensor:
+        """The search's gap ``(...)`` at poker-in-tool placements ``T_to_po (..., 4, 4)``: only
+        the smallest value per placement (a fused query on the CPU)."""
+        gap, _ = self.tool.min_sdf(T_to_po, self.pp, self.pp_clusters)
+        if not self.both:
+            return gap
+        if self.reverse_margin is None:
+            rev, _ = self.poker.min_sdf(geo.invert(T_to_po), self.tp, self.tp_clusters)
+            return torch.minimum(gap, rev)
+        # the reverse test only where it can change the hit: a forward gap above the
+        # margin means the surfaces are apart, so no tool sample is inside the poker
+        near = gap <= self.reverse_margin
+        rev, _ = self.poker.min_sdf(geo.invert(T_to_po[near]), self.tp, self.tp_clusters)
+        gap = gap.clone()
+        gap[near] = torch.minimum(gap[near], rev)
+        return gap
 
     def _indexed_detail(self, T_to_po: torch.Tensor):
         """The contact details from the fused search's deepest samples: SDF values and
@@ -362,6 +373,163 @@ def stroke_contact(
     n_w = geo.transform_vectors(T_w_to, n_to[..., None, :])[..., 0, :]
     c_po = geo.transform_points(geo.invert(T_to_po), c_to[..., None, :])[..., 0, :]
     distance = torch.where(hit, g_d, upto.amin(-1))
+    return StrokeContact(hit, s_stop, T_stop, c_w, n_w, c_to, c_po, distance)
+
+
+def line_contact(
+    poker,
+    tool,
+    T_world_ee_start: torch.Tensor,
+    T_world_ee_end: torch.Tensor,
+    T_ee_obj_poker: torch.Tensor,
+    T_world_ee_tool: torch.Tensor,
+    T_ee_obj_tool: torch.Tensor,
+    step: float = 0.004,
+    n_bisect: int = 5,
+    both_ways: bool = True,
+    poker_points: torch.Tensor | None = None,
+    tool_points: torch.Tensor | None = None,
+    indexed_detail: bool = False,
+    reverse_margin: float | None = None,
+) -> StrokeContact:
+    """:func:`stroke_contact` for a straight stroke: the poking hand translated from
+    ``T_world_ee_start`` to ``T_world_ee_end`` (``(..., 4, 4)``, the same rotation), the first
+    contact found by conservative advancement instead of a fixed grid of positions.
+
+    Each stroke advances by its gap over a Lipschitz bound of the gap along the line (the
+    SDFs' :attr:`~scope_torch.objects.ObjectModel.sdf_lipschitz` plus 1 for the
+    extrapolation outside their grids; with ``reverse_margin`` the gap less that margin, since
+    a tool sample inside the poker can only hide within it), but at least ``step`` (m): no
+    contact of the tested samples is skipped where the gap is above ``step`` times the bound,
+    and none thinner than ``step`` along the line is found, as with :func:`stroke_contact`'s
+    positions ``step`` apart. Far from the tool the strokes take long steps, so a stroke costs
+    a few queries instead of one per position. Then ``n_bisect`` bisections of the bracket.
+
+    Returns a :class:`StrokeContact` whose ``s`` is the travelled fraction in ``[0, 1]`` (the
+    path parameter of the two-pose path start, end); other fields as :func:`stroke_contact`'s.
+    """
+    for name, T in (
+        ("T_world_ee_start", T_world_ee_start),
+        ("T_world_ee_end", T_world_ee_end),
+        ("T_ee_obj_poker", T_ee_obj_poker),
+        ("T_world_ee_tool", T_world_ee_tool),
+        ("T_ee_obj_tool", T_ee_obj_tool),
+    ):
+        if T.dim() < 2 or T.shape[-2:] != (4, 4):
+            raise ValueError(f"{name} must have shape (..., 4, 4), got {tuple(T.shape)}")
+    if not (isinstance(step, (int, float)) and math.isfinite(step) and step > 0):
+        raise ValueError(f"step must be a finite length > 0 (m), got {step!r}")
+    if int(n_bisect) < 0:
+        raise ValueError("n_bisect must be >= 0")
+    lead = torch.broadcast_shapes(
+        T_world_ee_start.shape[:-2],
+        T_world_ee_end.shape[:-2],
+        T_ee_obj_poker.shape[:-2],
+        T_world_ee_tool.shape[:-2],
+        T_ee_obj_tool.shape[:-2],
+    )
+    A = T_world_ee_start.expand(*lead, 4, 4)
+    E = T_world_ee_end.expand(*lead, 4, 4)
+    if A.numel() and float((A[..., :3, :3] - E[..., :3, :3]).abs().amax()) > 1e-6:
+        raise ValueError("line_contact: the start and end poses must have the same rotation")
+    T_pe_po = T_ee_obj_poker.expand(*lead, 4, 4)
+    T_w_to = (T_world_ee_tool @ T_ee_obj_tool).expand(*lead, 4, 4)
+    T_to_w = geo.invert(T_w_to)
+    dt = A.dtype
+    gap_fn = _Gap(
+        poker,
+        tool,
+        T_to_w,
+        T_pe_po,
+        both_ways,
+        poker_points,
+        tool_points,
+        indexed_detail,
+        reverse_margin,
+    )
+    N = A[..., 0, 0].numel()
+    A_f, T_to_w_f, T_pe_po_f = A.reshape(N, 4, 4), T_to_w.reshape(N, 4, 4), T_pe_po.reshape(N, 4, 4)
+    delta = (E[..., :3, 3] - A[..., :3, 3]).reshape(N, 3)
+    length = delta.norm(dim=-1)
+    # the gap of a translated point set is Lipschitz with sqrt(L^2 + 1) (L the interpolant's,
+    # + 1 for the distance to the grid box outside it, in the orthogonal direction)
+    lip = math.sqrt(tool.sdf_lipschitz**2 + 1.0)
+    if both_ways:
+        lip = max(lip, math.sqrt(poker.sdf_lipschitz**2 + 1.0))
+    margin = float(reverse_margin) if (both_ways and reverse_margin is not None) else None
+
+    def at(u: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        T = A_f[rows].clone()
+        T[:, :3, 3] = T[:, :3, 3] + u[:, None] * delta[rows]
+        return T
+
+    def gap_at(u: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        return gap_fn.search_gap(T_to_w_f[rows] @ at(u, rows) @ T_pe_po_f[rows])
+
+    def bound_at(u: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The gap (as the search reads it: <= 0 is a contact) and a lower bound of the
+        distance the stroke can go before it can reach 0, times the Lipschitz bound."""
+        T_to_po = T_to_w_f[rows] @ at(u, rows) @ T_pe_po_f[rows]
+        fwd, _ = tool.min_sdf(T_to_po, gap_fn.pp, gap_fn.pp_clusters)
+        if not both_ways:
+            return fwd, fwd
+        # the reverse test wherever it decides the hit (margin) or the step: elsewhere no
+        # tool sample is within (forward gap - margin) of entering the poker
+        far = margin + lip * step if margin is not None else math.inf
+        near = fwd <= far
+        rev, _ = poker.min_sdf(geo.invert(T_to_po[near]), gap_fn.tp, gap_fn.tp_clusters)
+        g = fwd.clone()
+        g[near] = torch.minimum(fwd[near], rev)
+        room = torch.where(near, g, fwd - (margin if margin is not None else 0.0))
+        return g, room
+
+    u = torch.zeros(N, dtype=dt)
+    lo = torch.zeros(N, dtype=dt)
+    hit = torch.zeros(N, dtype=torch.bool)
+    done = length <= 0
+    best = torch.full((N,), math.inf, dtype=dt)
+    u_best = torch.zeros(N, dtype=dt)
+    du_min = step / length.clamp_min(1e-12)
+    for _ in range(int(math.ceil(float(length.max()) / step)) + 2 if N else 0):
+        rows = torch.nonzero(~done).flatten()
+        if len(rows) == 0:
+            break
+        ur = u[rows]
+        g, room = bound_at(ur, rows)
+        closer = g < best[rows]
+        best[rows] = torch.where(closer, g, best[rows])
+        u_best[rows] = torch.where(closer, ur, u_best[rows])
+        inside = g <= 0
+        hit[rows[inside]] = True
+        end = ~inside & (ur >= 1)
+        done[rows[inside | end]] = True
+        go = ~(inside | end)
+        r_go = rows[go]
+        lo[r_go] = ur[go]
+        adv = torch.maximum(room[go] / lip / length[r_go], du_min[r_go])
+        u[r_go] = (ur[go] + adv).clamp(max=1.0)
+    # a row still going after the budget (rounding) is read as a miss at the end
+    u = torch.where(hit, u, torch.ones_like(u))
+    lo = torch.where(hit, torch.minimum(lo, u), u)
+    hi = u.clone()
+    rows = torch.nonzero(hit & (hi > 0)).flatten()
+    for _ in range(int(n_bisect) if len(rows) else 0):
+        mid = 0.5 * (lo[rows] + hi[rows])
+        touch = gap_at(mid, rows) <= 0
+        hi[rows] = torch.where(touch, mid, hi[rows])
+        lo[rows] = torch.where(touch, lo[rows], mid)
+    all_rows = torch.arange(N)
+    u_detail = torch.where(hit, hi, u_best)
+    T_detail = at(u_detail, all_rows).reshape(*lead, 4, 4)
+    g_d, c_to, n_to, T_to_po = gap_fn(T_detail[..., None, :, :], detail=True)
+    g_d, c_to, n_to, T_to_po = g_d[..., 0], c_to[..., 0, :], n_to[..., 0, :], T_to_po[..., 0, :, :]
+    hit = hit.reshape(lead)
+    s_stop = torch.where(hit, hi.reshape(lead), torch.ones_like(hi).reshape(lead))
+    T_stop = torch.where(hit[..., None, None], T_detail, E)
+    c_w = geo.transform_points(T_w_to, c_to[..., None, :])[..., 0, :]
+    n_w = geo.transform_vectors(T_w_to, n_to[..., None, :])[..., 0, :]
+    c_po = geo.transform_points(geo.invert(T_to_po), c_to[..., None, :])[..., 0, :]
+    distance = torch.where(hit, g_d, best.reshape(lead))
     return StrokeContact(hit, s_stop, T_stop, c_w, n_w, c_to, c_po, distance)
 
 
