@@ -6,8 +6,7 @@ planning: the touch rig (:mod:`scope_torch.sim.touch_rig`) executes a poke with 
 in-hand poses through :func:`stroke_contact`; the next-touch selector
 (:mod:`scope_torch.active`) and the touch planner (:mod:`scope_torch.planning`) call the same
 function with *hypothesised* poses to predict what a poke would do. Nothing here reads a rig's
-truth, and nothing here imports :mod:`scope_torch.sim` (``scope_torch.sim.touch`` re-exports
-these names).
+truth, and nothing here imports :mod:`scope_torch.sim`.
 
 The model: the poking hand moves along a piecewise-linear path of hand poses (translation
 linear, rotation along the geodesic between consecutive poses). The poker touches the tool at

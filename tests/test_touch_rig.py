@@ -1,4 +1,4 @@
-"""The touch rig (scope_torch.sim.TouchRig) and the stroke geometry (sim.stroke_contact),
+"""The touch rig (scope_torch.sim.TouchRig) and the stroke geometry (stroke.stroke_contact),
 checked against the simulator's own ground truth, the objects' surfaces and brute force."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import torch
 from scope_torch import geometry as geo
 from scope_torch import sim
 from scope_torch.events import stack_events
-from scope_torch.sim.touch import interpolate_path, push_direction, stroke_contact
+from scope_torch.stroke import interpolate_path, push_direction, stroke_contact
 
 SEED = 3
 

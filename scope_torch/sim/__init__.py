@@ -13,7 +13,6 @@ from ._common import GRIPPER_MAX_OPENING, SimulationError
 from .dual_arm import DualArmConfig, sample_dual_arm_event, sample_dual_arm_events
 from .noise import SensorNoise, WindowConfig
 from .poke import PokeConfig, sample_poke_event, sample_poke_events
-from .touch import StrokeContact, stroke_contact
 from .touch_rig import RigTruth, TouchCandidates, TouchRig, TouchRigConfig
 
 __all__ = [
@@ -31,6 +30,4 @@ __all__ = [
     "TouchRigConfig",
     "TouchCandidates",
     "RigTruth",
-    "StrokeContact",
-    "stroke_contact",
 ]

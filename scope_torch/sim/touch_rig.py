@@ -5,7 +5,7 @@ robot knows (the nominal grasps and the arm poses; the stream of ``seed``), and 
 pair of true in-hand poses (the stream of ``truth_seed``, default ``seed``) that stays fixed
 over all touches (no slip). ``rig.touch(i)`` executes candidate ``i`` with the true poses: the
 poking hand moves along the candidate's straight stroke until the true poker first meets the
-true tool (:func:`scope_torch.sim.touch.stroke_contact`), then presses (see docs/sim.md,
+true tool (:func:`scope_torch.stroke.stroke_contact`), then presses (see docs/sim.md,
 "Several touches: TouchRig").
 """
 
@@ -23,6 +23,7 @@ import torch
 from .. import geometry as geo
 from ..events import ContactEvent, GroundTruth
 from ..planning import TouchCandidates
+from ..stroke import interpolate_path, push_direction, stroke_contact
 from . import noise as nz
 from ._common import (
     SimulationError,
@@ -45,7 +46,6 @@ from .measure import RigContext as _Context
 from .measure import force_detected as _detected
 from .measure import measure_touch
 from .placement import draw_stratified, normal_strata, reachable_contact_points, sample_in_hand_pose
-from .touch import interpolate_path, push_direction, stroke_contact
 
 __all__ = ["TouchRig", "TouchRigConfig", "TouchCandidates", "RigTruth", "build_touch_rigs"]
 
