@@ -435,7 +435,9 @@ class _Groups:
         self.valid = torch.zeros(G, L, dtype=torch.bool)
         self.idx[gid[order], rank] = order
         self.valid[gid[order], rank] = True
-        self.w = self.valid.to(points.dtype) / counts.clamp_min(1).to(points.dtype)[:, None]
+        # (G, N) the groups' means as one matrix product
+        self.w = torch.zeros(G, gid.numel(), dtype=points.dtype)
+        self.w[gid, torch.arange(gid.numel())] = 1.0 / counts.clamp_min(1).to(points.dtype)[gid]
         c = self.centres(points[None])[0]
         d = (points[self.idx] - c[:, None]).norm(dim=-1)
         d = torch.where(self.valid, d, torch.zeros_like(d))
@@ -443,7 +445,7 @@ class _Groups:
 
     def centres(self, x: torch.Tensor) -> torch.Tensor:
         """``(R, G, 3)`` the groups' centres in the placed sets ``x (R, N, 3)``."""
-        return torch.einsum("gl,rgli->rgi", self.w.to(x.dtype), x[:, self.idx])
+        return self.w.to(x.dtype) @ x
 
     def gather(self, x: torch.Tensor, r: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         """``(n, L, 3)`` the points of groups ``g`` in rows ``r`` of ``x (R, N, 3)``."""
