@@ -44,7 +44,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from .common import CLIError, log, positive_int
+from .args import CLIError, log, positive_int
 
 __all__ = [
     "DEFAULT_RAY_CHUNK",

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,6 +21,7 @@ import torch
 from ..devices import DeviceError
 from ..devices import resolve_device as _resolve_device
 from ..objects import known_objects
+from .args import CLIError, log, positive_int, positive_ints
 
 __all__ = [
     "TRUTH_PROTOCOLS",
@@ -46,34 +46,6 @@ __all__ = [
 ]
 
 
-class CLIError(ValueError):
-    """An error the CLI reports as one line (``scope-torch CMD: error: ...``), exit status 2."""
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1 (argparse names the option in its error)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {v}")
-    return v
-
-
-def positive_ints(text: str) -> tuple[int, ...]:
-    """argparse type: comma-separated integers >= 1 (``"10,20"`` -> ``(10, 20)``)."""
-    try:
-        v = tuple(int(x) for x in str(text).split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"must be comma-separated integers >= 1, got {text!r}"
-        ) from None
-    if not v or any(x < 1 for x in v):
-        raise argparse.ArgumentTypeError(f"must be comma-separated integers >= 1, got {text!r}")
-    return v
-
-
 def resolve_device(name: str | None) -> torch.device:
     """``"cpu"`` / ``"cuda"`` / ``"cuda:N"`` -> torch.device, with a clear error when CUDA is
     not available in this torch build or on this machine (:func:`scope_torch.devices.
@@ -91,12 +63,6 @@ def set_threads(n: int | None) -> int:
             raise CLIError(f"--threads must be >= 1, got {n}")
         torch.set_num_threads(int(n))
     return torch.get_num_threads()
-
-
-def log(quiet: bool, msg: str) -> None:
-    """``msg`` on stderr unless ``quiet``."""
-    if not quiet:
-        print(msg, file=sys.stderr, flush=True)
 
 
 def json_ready(o: Any) -> Any:
