@@ -20,30 +20,37 @@ in a fixed number of batched stages (no Python loop over proposals or trials):
    least ``edge_margin`` from the nearest sample of another face, a normal more than
    ``edge_angle`` away).
 2. **Cheap checks** on all proposals: the poking hand approaches from its own side (its z
-   within ``approach_cone`` of the shoulder-to-hand line), and the poker, at the stroke's
-   start, target and end under the belief mean, stays ``keepout_margin`` clear of the holding
-   hand's hardware (the collision primitives of every link rigidly attached to its E frame),
-   and the tool clear of the poking hand's.
-3. **A preliminary score** picks a shortlist (``shortlist`` x k): rim and face-interior
-   targets, far from the earlier contacts (their points on the tool under the belief mean) and
-   with poking-hand orientations far from the earlier touches' (so that the poker's offset and
-   the tool's separate).
-4. **The belief's prediction** (:func:`scope_torch.stroke.stroke_contact`, batched over
-   shortlist x kept pairs, on a long stroke from ``standoff_max`` before the target to
-   ``travel_max`` past it): each pair's hit, first-contact distance, contact normal and point.
-   A candidate's **standoff** is ``standoff_min`` or the earliest predicted contact plus
-   ``travel_margin``, its **travel** the latest predicted contact plus ``travel_margin`` (a
-   guarded move: it stops at the first contact, so the travel only bounds how far it goes
-   when the tool is not there). The final score adds the predicted hit probability and the
-   share of predicted hits on the target's own face, ``edge_margin`` clear of its edges,
-   under the whole belief.
+   within ``approach_cone`` of the shoulder-to-hand line), and the poker, at the long stroke's
+   start and at the target under the belief mean, stays ``keepout_margin`` clear of the
+   holding hand's hardware (the collision primitives of every link rigidly attached to its E
+   frame), and the tool clear of the poking hand's.
+3. **A preliminary score** ranks them: rim and face-interior targets, far from the earlier
+   contacts (their points on the tool under the belief mean) and with poking-hand
+   orientations far from the earlier touches' (so that the poker's offset and the tool's
+   separate). The best ``pool`` x k go on to **IK at the target** (the fused damped
+   least squares of :mod:`scope_torch.robot.ik`, from the poking arm's joints at the latest
+   touch; from its home joints only where that fails; within the joint limits,
+   ``limit_margin``) and **the mean's first contact** on the long stroke from
+   ``standoff_max`` before the target to ``travel_max`` past it, which must be the target
+   (within ``target_tol``).
+4. **The belief's prediction** for the best ``shortlist`` x k of the survivors
+   (:func:`scope_torch.stroke.line_contact`: conservative advancement along the long stroke,
+   ``predict_step``, batched over shortlist x kept pairs and draws of a widened belief): each
+   pose's hit, first-contact distance, contact normal and point. A candidate's **standoff**
+   is ``standoff_min`` or the earliest predicted contact plus ``travel_margin``, its
+   **travel** the latest predicted contact plus ``travel_margin`` (a guarded move: it stops at
+   the first contact, so the travel only bounds how far it goes when the tool is not there).
+   The final score adds the predicted hit probability and the share of predicted hits on the
+   target's own face, ``edge_margin`` clear of its edges, under the whole belief.
 5. **Realisation** of the shortlist's strokes (``path_poses`` poses from the standoff to the
-   travel): batched IK (the arm's damped least squares, from the poking arm's joints at the
-   latest touch and from its home joints) within the joint limits (``limit_margin``), joints
-   continuous along the stroke (``max_joint_step``); the poker clear of the holding hand's
-   hardware by ``keepout_margin`` under every kept pair's poses at three stroke poses; and both
-   whole arms at the stroke's start, target and end: arm-arm (``arm_clearance``),
-   object-arm and table.
+   travel): IK of every pose from the target's joints (a few centimetres away: the kernel's
+   rows stop on convergence, ``ik_tol``) within the joint limits, joints continuous along the
+   stroke (``max_joint_step``); the poker clear of the holding hand's hardware by
+   ``keepout_margin`` under every kept pair's poses at the stroke's start and at that pair's
+   predicted stop; and both whole arms at the stroke's start, target and end: arm-arm
+   (``arm_clearance``), object-arm and table. The point sets' checks are culled exactly by
+   bounding spheres (2 cm groups of an object's samples, each box's samples) and the holding
+   arm is placed once per trial.
 6. **Choice** of ``k`` among the realisable ones: greedily by score, each pick lowering the
    score of the candidates aimed near it (``spread``), so that the set covers several faces.
 
@@ -252,11 +259,14 @@ class PlanConfig:
             "arm_clearance",
             "edge_margin",
             "spread",
-            "predict_step",
         ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"PlanConfig.{name} must be a finite length >= 0 (m), got {v!r}")
+        if not (isinstance(self.predict_step, (int, float)) and 0 < self.predict_step < 0.05):
+            raise ValueError(
+                f"PlanConfig.predict_step must be in (0, 0.05) m, got {self.predict_step!r}"
+            )
         if not 0 < self.standoff_min <= self.standoff_max:
             raise ValueError("PlanConfig: need 0 < standoff_min <= standoff_max")
         if not self.travel_max > self.travel_margin:
