@@ -21,6 +21,12 @@ def objects_dir() -> Path:
     return Path(os.environ.get("SCOPE_TORCH_OBJECTS", REPO_ROOT / "objects"))
 
 
+def known_objects() -> list[str]:
+    """Names of the objects shipped in ``objects_dir()`` (one ``<name>.json`` each)."""
+    d = objects_dir()
+    return sorted(p.stem for p in d.glob("*.json")) if d.is_dir() else []
+
+
 def cache_dir() -> Path:
     """User cache directory for SDF grids: $SCOPE_TORCH_CACHE, else $XDG_CACHE_HOME/scope_torch."""
     env = os.environ.get("SCOPE_TORCH_CACHE")

@@ -46,7 +46,7 @@ import torch
 import trimesh
 
 from scope_torch._paths import cache_dir as _default_cache_dir
-from scope_torch._paths import objects_dir
+from scope_torch._paths import known_objects, objects_dir
 
 __all__ = [
     "ObjectModel",
@@ -153,12 +153,6 @@ def _check_watertight(mesh: trimesh.Trimesh, label: str) -> trimesh.Trimesh:
     if not mesh.volume > 0:
         raise ValueError(f"mesh {label} encloses no volume")
     return mesh
-
-
-def known_objects() -> list[str]:
-    """Names of the objects shipped in ``objects_dir()`` (one ``<name>.json`` each)."""
-    d = objects_dir()
-    return sorted(p.stem for p in d.glob("*.json")) if d.is_dir() else []
 
 
 # ---------------------------------------------------------------------------------------------

@@ -269,6 +269,57 @@ def test_building_the_parser_imports_no_plotting_or_solver():
     assert out.stdout.strip() == "[]"
 
 
+def test_a_command_imports_only_its_own_experiment_and_demo_help_no_torch():
+    """``main`` registers only the command its arguments name: ``demo --help`` imports neither
+    torch nor trimesh, ``eval touches --help`` no other experiment; ``--help`` lists them all."""
+    code = (
+        "import json, sys\nfrom scope_torch.cli import main\n"
+        "def run(*argv):\n"
+        "    try:\n        main(list(argv))\n"
+        "    except SystemExit as e:\n        print('<<MARK>>exit', e.code)\n"
+        "run('demo', '--help')\n"
+        "print('<<MARK>>loaded', json.dumps(['torch' in sys.modules,"
+        " 'trimesh' in sys.modules]))\n"
+        "run('eval', 'touches', '--help')\n"
+        "print('<<MARK>>loaded', json.dumps(sorted(m.rsplit('.', 1)[1] for m in sys.modules"
+        " if m.startswith('scope_torch.experiments.'))))\n"
+        "run('--help')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    # demo's help, exit, loaded + touches' help, exit, loaded + the top help, exit
+    demo, exit1, loaded1, exit2, loaded2, exit3 = out.stdout.split("<<MARK>>")
+    assert [e.strip() for e in (exit1, exit2, exit3)] == ["exit 0"] * 3
+    (first, touches), (second, top) = (x.split("\n", 1) for x in (loaded1, loaded2))
+    assert "usage: scope-torch demo" in demo and "--touches" in demo
+    assert "{hex_key,poker,wrench}" in demo and "(default: wrench)" in demo
+    assert json.loads(first.split(None, 1)[1]) == [False, False]
+    assert "usage: scope-torch eval touches" in touches and "--seed" in touches
+    mods = set(json.loads(second.split(None, 1)[1]))
+    assert "touches" in mods and not {"cpfgrasp", "ablation", "sweep", "refine", "bench"} & mods
+    for name in ("info", "demo", "eval", "train-prior", "bench", "estimate"):  # all listed
+        assert f"    {name}" in top, name
+
+
+def test_demo_prints_its_first_line_before_torch_is_imported(tmp_path):
+    """The first line of ``scope-torch demo`` comes before torch's import: a finder that stops
+    the process at ``import torch`` sees the demo's line already printed."""
+    code = (
+        "import sys\n"
+        "class Stop:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'torch':\n"
+        "            print('torch imported', flush=True)\n"
+        "            raise SystemExit(0)\n"
+        "sys.meta_path.insert(0, Stop())\n"
+        f"sys.argv = ['scope-torch', 'demo', '--out', {str(tmp_path)!r}, '--touches', '2']\n"
+        "from scope_torch.cli import main\nmain()\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    lines = out.stdout.splitlines()
+    assert lines[0].startswith("SCOPE demo: 2 touches, tool=wrench, poker=poker, seed=0")
+    assert lines[1:] == ["torch imported"]
+
+
 def test_demo_runs_touches_and_writes_figures(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path), "--touches", "2"]) == 0
     out = capsys.readouterr().out

@@ -9,7 +9,8 @@
 
 ``scope-torch`` (:mod:`scope_torch.cli`) builds its parser from the two registries below and
 nothing else: ``EVAL`` are the sub-commands of ``scope-torch eval``, ``COMMANDS`` the top-level
-ones, each ``command name -> module`` (in this package; imported when the parser is built).
+ones, each ``command name -> module`` (in this package; imported when the parser is built:
+only the module of the command the arguments name, every one for ``--help``).
 
 Adding an experiment ``touches`` (``scope-torch eval touches``): write
 ``scope_torch/experiments/touches.py`` with ``add_parser`` (registering the name

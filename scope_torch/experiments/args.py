@@ -1,5 +1,6 @@
-"""The experiments' command-line primitives: argument types, the one-line CLI error and
-stderr logging (below :mod:`.common` and :mod:`.cluster`, which both use them)."""
+"""The experiments' command-line primitives: argument types, the one-line CLI error,
+stderr logging and the help formatter (below :mod:`.common` and :mod:`.cluster`, which both use
+them; no torch here, so a command's parser is built without it)."""
 
 from __future__ import annotations
 
@@ -39,3 +40,23 @@ def log(quiet: bool, msg: str) -> None:
     """``msg`` on stderr unless ``quiet``."""
     if not quiet:
         print(msg, file=sys.stderr, flush=True)
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions kept as written; an option's default shown when it has one (not None or
+    False)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        d = action.default
+        if "%(default)" in text or d is None or d is False or d is argparse.SUPPRESS:
+            return text
+        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            text += " (default: %(default)s)"
+        return text
+
+
+def formatter() -> type[argparse.HelpFormatter]:
+    """The experiments' help formatter (``formatter_class=``): defaults shown where set,
+    descriptions kept as written."""
+    return _Formatter

@@ -21,7 +21,7 @@ import torch
 from ..devices import DeviceError
 from ..devices import resolve_device as _resolve_device
 from ..objects import known_objects
-from .args import CLIError, log, positive_int, positive_ints
+from .args import CLIError, formatter, log, positive_int, positive_ints
 
 __all__ = [
     "TRUTH_PROTOCOLS",
@@ -32,6 +32,7 @@ __all__ = [
     "add_scope_options",
     "command",
     "cpu",
+    "formatter",
     "generator",
     "json_ready",
     "log",
@@ -259,23 +260,3 @@ def add_objects(s: argparse.ArgumentParser, tool: str = "wrench", poker: str = "
     names = known_objects()
     s.add_argument("--tool", choices=names, default=tool, help="the tool arm's held object")
     s.add_argument("--poker", choices=names, default=poker, help="the poking arm's held object")
-
-
-class _Formatter(argparse.RawDescriptionHelpFormatter):
-    """Descriptions kept as written; an option's default shown when it has one (not None or
-    False)."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        text = action.help or ""
-        d = action.default
-        if "%(default)" in text or d is None or d is False or d is argparse.SUPPRESS:
-            return text
-        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
-            text += " (default: %(default)s)"
-        return text
-
-
-def formatter() -> type[argparse.HelpFormatter]:
-    """The experiments' help formatter (``formatter_class=``): defaults shown where set,
-    descriptions kept as written."""
-    return _Formatter

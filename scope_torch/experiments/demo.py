@@ -9,32 +9,37 @@ import argparse
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
+from .._paths import known_objects
+from .args import formatter, positive_int
 
-from .. import metrics, sim
-from ..geometry import matrix_to_se2
-from ..objects import known_objects
-from ..scope import Scope, ScopeConfig
-from .common import formatter, positive_int
+if TYPE_CHECKING:
+    import torch
 
 __all__ = ["add_parser"]
 
 
 def _fmt_xzt(v: torch.Tensor) -> str:
+    import torch
+
     x, z, t = (float(a) for a in v)
     return f"x {x * 100:+6.2f} cm  z {z * 100:+6.2f} cm  theta {torch.rad2deg(torch.tensor(t)):+6.1f} deg"  # noqa: E501
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    # the first line before any work (the rig, the kernels' load, the object models)
+    # the first line before any work (torch's import, the rig, the kernels' load, the objects)
     print(
         f"SCOPE demo: {args.touches} touches, tool={args.tool}, poker={args.poker}, "
         f"seed={args.seed}; building the touch rig ...",
         flush=True,
     )
+    import torch
+
+    from .. import metrics, sim
     from ..active import select_touch
+    from ..geometry import matrix_to_se2
+    from ..scope import Scope, ScopeConfig
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
