@@ -29,10 +29,10 @@ in a fixed number of batched stages (no Python loop over proposals or trials):
    orientations far from the earlier touches' (so that the poker's offset and the tool's
    separate). The best ``pool`` x k go on to **IK at the target** (the fused damped
    least squares of :mod:`scope_torch.robot.ik`, from the poking arm's joints at the latest
-   touch; from its home joints only where that fails; within the joint limits,
-   ``limit_margin``) and **the mean's first contact** on the long stroke from
-   ``standoff_max`` before the target to ``travel_max`` past it, which must be the target
-   (within ``target_tol``).
+   touch; from its home joints and ``ik_restarts`` random ones only where that fails; within
+   the joint limits, ``limit_margin``) and **the mean's first contact** on the long stroke
+   from ``standoff_max`` before the target to ``travel_max`` past it, which must be the
+   target (within ``target_tol``).
 4. **The belief's prediction** for the best ``shortlist`` x k of the survivors
    (:func:`scope_torch.stroke.line_contact`: conservative advancement along the long stroke,
    ``predict_step``, batched over shortlist x kept pairs and draws of a widened belief): each
@@ -220,6 +220,7 @@ class PlanConfig:
     limit_margin: float = 1e-3
     ik_iters: int = 60
     ik_tol: float = 1e-7
+    ik_restarts: int = 4
     spread: float = 0.015
     predict_points: tuple[int, int] = (150, 300)
     wide_draws: int = 16
@@ -236,6 +237,16 @@ class PlanConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"PlanConfig.{name} must be an integer >= 1, got {v!r}")
+        if isinstance(self.ik_restarts, bool) or not isinstance(
+            self.ik_restarts, (int, np.integer)
+        ):
+            raise ValueError(
+                f"PlanConfig.ik_restarts must be an integer >= 0, got {self.ik_restarts!r}"
+            )
+        if self.ik_restarts < 0:
+            raise ValueError(
+                f"PlanConfig.ik_restarts must be an integer >= 0, got {self.ik_restarts!r}"
+            )
         for name in ("pool", "shortlist"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 1:
@@ -455,7 +466,9 @@ class _Groups:
 
     def centres(self, x: torch.Tensor) -> torch.Tensor:
         """``(R, G, 3)`` the groups' centres in the placed sets ``x (R, N, 3)``."""
-        return self.w.to(x.dtype) @ x
+        R, N = x.shape[:2]
+        flat = x.transpose(1, 2).reshape(R * 3, N)  # one matrix product for all rows
+        return (flat @ self.w.to(x.dtype).T).reshape(R, 3, -1).transpose(1, 2).contiguous()
 
     def gather(self, x: torch.Tensor, r: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         """``(n, L, 3)`` the points of groups ``g`` in rows ``r`` of ``x (R, N, 3)``."""
@@ -927,7 +940,8 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
         q_h, c_h = robot.inverse_kinematics(
             T_t[again],
             q0=arm_p.q_home.expand(len(again), 7),
-            n_restarts=0,
+            n_restarts=cfg.ik_restarts,
+            generator=gen,
             tol=cfg.ik_tol,
             max_iter=cfg.ik_iters,
         )
