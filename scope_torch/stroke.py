@@ -14,7 +14,9 @@ the first path position where a surface sample of one object reaches the other's
 (signed distance <= 0): poker samples in the tool's SDF and, with ``both_ways``, tool samples
 in the poker's SDF (a sharp tool edge meeting the poker's side between its samples). Positions
 are sampled ``substeps`` times per path segment (one batched SDF query for the whole stroke),
-then the first crossing is refined by bisection.
+then the first crossing is refined by bisection. :func:`line_contact` answers the same question
+for a straight stroke (a translation) by conservative advancement: a few queries per stroke
+where the tool is far, the same hits and stops as a fine search (the planner's prediction).
 """
 
 from __future__ import annotations
@@ -472,10 +474,9 @@ def line_contact(
         fwd, _ = tool.min_sdf(T_to_po, gap_fn.pp, gap_fn.pp_clusters)
         if not both_ways:
             return fwd, fwd
-        # the reverse test wherever it decides the hit (margin) or the step: elsewhere no
-        # tool sample is within (forward gap - margin) of entering the poker
-        far = margin + lip * step if margin is not None else math.inf
-        near = fwd <= far
+        # the reverse test only where it can decide the hit (margin): elsewhere no tool sample
+        # is within (forward gap - margin) of entering the poker
+        near = fwd <= (margin if margin is not None else math.inf)
         rev, _ = poker.min_sdf(geo.invert(T_to_po[near]), gap_fn.tp, gap_fn.tp_clusters)
         g = fwd.clone()
         g[near] = torch.minimum(fwd[near], rev)
