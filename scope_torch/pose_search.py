@@ -70,8 +70,9 @@ class PoseSearchConfig:
             ``c log(1 + L_J / c)`` (equal to ``L_J`` for small values, logarithmic beyond
             ``c``), so that one touch the model cannot explain does not outweigh the others.
         normals: the joint contact model's normal (:func:`~scope_torch.losses.joint_contact`):
-            "tool" (the tool SDF's gradient) or "both" (the better of that and the poker's own
-            normal, for the poker's smooth tip or rod on the tool's edges and corners).
+            "tool" (default: the tool SDF's gradient) or "both" (the better of that and the
+            poker's own normal, so that the poker's smooth tip or rod on the tool's edges and
+            corners fits at the truth; its measured effect: docs/multitouch.md, "Edges").
         min_hits: SCOPE runs the search only for the trials with at least this many touches
             that hit; the others keep the filter's kept pairs.
         spread: the kept pairs' weights are ``exp(spread * S)`` (S is a sum of squared whitened

@@ -365,7 +365,14 @@ def test_search_score_is_the_joint_contact_model_of_every_touch(touches, searche
             e2 = dataclasses.replace(e2, **{arm: m2})
         T = {k: geo.se2_to_matrix(r.poses[k].xzt) @ r.nominal[k] for k in ("poker", "tool")}
         j = losses.joint_contact(
-            e2, T["poker"], T["tool"], cfg.mu, cfg.n_f, s.gap_sigma, s.tangency_sigma
+            e2,
+            T["poker"],
+            T["tool"],
+            cfg.mu,
+            cfg.n_f,
+            s.gap_sigma,
+            s.tangency_sigma,
+            normals=s.normals,
         )["L_J"]
         total = total + torch.diagonal(j)  # pair i = (poker i, tool i)
     assert torch.allclose(r.search["score"], total, rtol=1e-9, atol=1e-9)

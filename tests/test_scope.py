@@ -617,6 +617,7 @@ def _summed_joint_contact(cfg, result, events):
             s.tangency_sigma,
             (s.force_sigma, s.lever_sigma),
             pairwise=True,
+            normals=s.normals,
         )["L_J"]
         for e in events
     )

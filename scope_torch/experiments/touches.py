@@ -347,7 +347,7 @@ def run(
 ) -> dict[str, Any]:
     """The several-touch evaluation (see the module doc): trial ``b`` is the rig of seed
     ``seed + b``; the same rigs for every policy."""
-    from ..sim import TouchRig
+    from ..sim.touch_rig import build_touch_rigs
 
     for p in policies:
         if p not in EVAL_POLICIES:
@@ -361,10 +361,9 @@ def run(
     if stop_sd is not None and not (len(stop_sd) == 2 and min(stop_sd) >= 0):
         raise ValueError(f"stop_sd must be (mm >= 0, deg >= 0), got {stop_sd!r}")
     t0 = time.perf_counter()
-    rigs = [
-        TouchRig(tool=tool, poker=poker, seed=seed + b, n_candidates=candidates)
-        for b in range(trials)
-    ]
+    rigs = build_touch_rigs(
+        range(seed, seed + trials), tool, poker, quiet=quiet, n_candidates=candidates
+    )
     log(quiet, f"built {trials} touch rigs in {time.perf_counter() - t0:.1f} s")
     out: dict[str, Any] = {
         "experiment": "touches",
