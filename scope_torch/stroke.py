@@ -238,6 +238,59 @@ class _Gap:
         return gap, torch.where(rev, c_r, c_f), torch.where(rev, n_r, n_f2), T_to_po
 
 
+def _check_poses(**poses: torch.Tensor) -> None:
+    for name, T in poses.items():
+        if T.dim() < 2 or T.shape[-2:] != (4, 4):
+            raise ValueError(f"{name} must have shape (..., 4, 4), got {tuple(T.shape)}")
+
+
+def _placed_gap(poker, tool, path_lead, grasps, opts) -> tuple[torch.Size, torch.Tensor, _Gap]:
+    """The checks and set-up the two stroke searches share: ``grasps`` the poses
+    ``(T_ee_obj_poker, T_world_ee_tool, T_ee_obj_tool)``, ``opts`` the options ``(both_ways,
+    poker_points, tool_points, indexed_detail, reverse_margin)``; ``path_lead`` the stroke's own
+    batch dimensions. Returns the broadcast batch shape, ``T_world_tool`` and the gap."""
+    T_ee_obj_poker, T_world_ee_tool, T_ee_obj_tool = grasps
+    reverse_margin = opts[-1]
+    if reverse_margin is not None and not (
+        isinstance(reverse_margin, (int, float))
+        and not isinstance(reverse_margin, bool)
+        and math.isfinite(reverse_margin)
+        and reverse_margin >= 0
+    ):
+        raise ValueError(
+            f"reverse_margin must be None or a finite number >= 0 (m), got {reverse_margin!r}"
+        )
+    _check_poses(
+        T_ee_obj_poker=T_ee_obj_poker, T_world_ee_tool=T_world_ee_tool, T_ee_obj_tool=T_ee_obj_tool
+    )
+    lead = torch.broadcast_shapes(
+        path_lead, T_ee_obj_poker.shape[:-2], T_world_ee_tool.shape[:-2], T_ee_obj_tool.shape[:-2]
+    )
+    T_pe_po = T_ee_obj_poker.expand(*lead, 4, 4)
+    T_w_to = (T_world_ee_tool @ T_ee_obj_tool).expand(*lead, 4, 4)
+    return lead, T_w_to, _Gap(poker, tool, geo.invert(T_w_to), T_pe_po, *opts)
+
+
+def _contact(
+    gap_fn: _Gap,
+    T_w_to: torch.Tensor,
+    T_detail: torch.Tensor,
+    hit: torch.Tensor,
+    s_stop: torch.Tensor,
+    T_stop: torch.Tensor,
+    miss_distance: torch.Tensor,
+) -> StrokeContact:
+    """The :class:`StrokeContact` of the strokes' detail poses ``T_detail (..., 4, 4)`` (the
+    contact of a hit, the closest approach of a miss, whose distance is ``miss_distance``)."""
+    g_d, c_to, n_to, T_to_po = gap_fn(T_detail[..., None, :, :], detail=True)
+    g_d, c_to, n_to, T_to_po = g_d[..., 0], c_to[..., 0, :], n_to[..., 0, :], T_to_po[..., 0, :, :]
+    c_w = geo.transform_points(T_w_to, c_to[..., None, :])[..., 0, :]
+    n_w = geo.transform_vectors(T_w_to, n_to[..., None, :])[..., 0, :]
+    c_po = geo.transform_points(geo.invert(T_to_po), c_to[..., None, :])[..., 0, :]
+    distance = torch.where(hit, g_d, miss_distance)
+    return StrokeContact(hit, s_stop, T_stop, c_w, n_w, c_to, c_po, distance)
+
+
 def stroke_contact(
     poker,
     tool,
@@ -295,44 +348,11 @@ def stroke_contact(
         raise ValueError(f"T_world_ee_path needs at least 2 poses, got P = {P}")
     if int(substeps) < 1 or int(n_bisect) < 0:
         raise ValueError("substeps must be >= 1 and n_bisect >= 0")
-    if reverse_margin is not None and not (
-        isinstance(reverse_margin, (int, float))
-        and not isinstance(reverse_margin, bool)
-        and math.isfinite(reverse_margin)
-        and reverse_margin >= 0
-    ):
-        raise ValueError(
-            f"reverse_margin must be None or a finite number >= 0 (m), got {reverse_margin!r}"
-        )
-    for name, T in (
-        ("T_ee_obj_poker", T_ee_obj_poker),
-        ("T_world_ee_tool", T_world_ee_tool),
-        ("T_ee_obj_tool", T_ee_obj_tool),
-    ):
-        if T.dim() < 2 or T.shape[-2:] != (4, 4):
-            raise ValueError(f"{name} must have shape (..., 4, 4), got {tuple(T.shape)}")
-    lead = torch.broadcast_shapes(
-        T_world_ee_path.shape[:-3],
-        T_ee_obj_poker.shape[:-2],
-        T_world_ee_tool.shape[:-2],
-        T_ee_obj_tool.shape[:-2],
-    )
+    opts = (both_ways, poker_points, tool_points, indexed_detail, reverse_margin)
+    grasps = (T_ee_obj_poker, T_world_ee_tool, T_ee_obj_tool)
+    lead, T_w_to, gap_fn = _placed_gap(poker, tool, T_world_ee_path.shape[:-3], grasps, opts)
     path = T_world_ee_path.expand(*lead, P, 4, 4)
-    T_pe_po = T_ee_obj_poker.expand(*lead, 4, 4)
-    T_w_to = (T_world_ee_tool @ T_ee_obj_tool).expand(*lead, 4, 4)
-    T_to_w = geo.invert(T_w_to)
     dt = path.dtype
-    gap_fn = _Gap(
-        poker,
-        tool,
-        T_to_w,
-        T_pe_po,
-        both_ways,
-        poker_points,
-        tool_points,
-        indexed_detail,
-        reverse_margin,
-    )
 
     # 1. the sampled stroke: one batched query over all positions
     n = int(substeps)
@@ -366,15 +386,9 @@ def stroke_contact(
     closest = upto.argmin(-1)
     s_detail = torch.where(hit, hi, s_grid[closest])
     T_detail = interpolate_path(path, s_detail)
-    g_d, c_to, n_to, T_to_po = gap_fn(T_detail[..., None, :, :], detail=True)
-    g_d, c_to, n_to, T_to_po = g_d[..., 0], c_to[..., 0, :], n_to[..., 0, :], T_to_po[..., 0, :, :]
     s_stop = torch.where(hit, hi, torch.full_like(hi, P - 1.0))
     T_stop = torch.where(hit[..., None, None], T_detail, path[..., -1, :, :])
-    c_w = geo.transform_points(T_w_to, c_to[..., None, :])[..., 0, :]
-    n_w = geo.transform_vectors(T_w_to, n_to[..., None, :])[..., 0, :]
-    c_po = geo.transform_points(geo.invert(T_to_po), c_to[..., None, :])[..., 0, :]
-    distance = torch.where(hit, g_d, upto.amin(-1))
-    return StrokeContact(hit, s_stop, T_stop, c_w, n_w, c_to, c_po, distance)
+    return _contact(gap_fn, T_w_to, T_detail, hit, s_stop, T_stop, upto.amin(-1))
 
 
 def line_contact(
@@ -409,47 +423,23 @@ def line_contact(
     Returns a :class:`StrokeContact` whose ``s`` is the travelled fraction in ``[0, 1]`` (the
     path parameter of the two-pose path start, end); other fields as :func:`stroke_contact`'s.
     """
-    for name, T in (
-        ("T_world_ee_start", T_world_ee_start),
-        ("T_world_ee_end", T_world_ee_end),
-        ("T_ee_obj_poker", T_ee_obj_poker),
-        ("T_world_ee_tool", T_world_ee_tool),
-        ("T_ee_obj_tool", T_ee_obj_tool),
-    ):
-        if T.dim() < 2 or T.shape[-2:] != (4, 4):
-            raise ValueError(f"{name} must have shape (..., 4, 4), got {tuple(T.shape)}")
+    _check_poses(T_world_ee_start=T_world_ee_start, T_world_ee_end=T_world_ee_end)
     if not (isinstance(step, (int, float)) and math.isfinite(step) and step > 0):
         raise ValueError(f"step must be a finite length > 0 (m), got {step!r}")
     if int(n_bisect) < 0:
         raise ValueError("n_bisect must be >= 0")
-    lead = torch.broadcast_shapes(
-        T_world_ee_start.shape[:-2],
-        T_world_ee_end.shape[:-2],
-        T_ee_obj_poker.shape[:-2],
-        T_world_ee_tool.shape[:-2],
-        T_ee_obj_tool.shape[:-2],
-    )
+    opts = (both_ways, poker_points, tool_points, indexed_detail, reverse_margin)
+    grasps = (T_ee_obj_poker, T_world_ee_tool, T_ee_obj_tool)
+    ends = torch.broadcast_shapes(T_world_ee_start.shape[:-2], T_world_ee_end.shape[:-2])
+    lead, T_w_to, gap_fn = _placed_gap(poker, tool, ends, grasps, opts)
     A = T_world_ee_start.expand(*lead, 4, 4)
     E = T_world_ee_end.expand(*lead, 4, 4)
     if A.numel() and float((A[..., :3, :3] - E[..., :3, :3]).abs().amax()) > 1e-6:
         raise ValueError("line_contact: the start and end poses must have the same rotation")
-    T_pe_po = T_ee_obj_poker.expand(*lead, 4, 4)
-    T_w_to = (T_world_ee_tool @ T_ee_obj_tool).expand(*lead, 4, 4)
-    T_to_w = geo.invert(T_w_to)
     dt = A.dtype
-    gap_fn = _Gap(
-        poker,
-        tool,
-        T_to_w,
-        T_pe_po,
-        both_ways,
-        poker_points,
-        tool_points,
-        indexed_detail,
-        reverse_margin,
-    )
     N = A[..., 0, 0].numel()
-    A_f, T_to_w_f, T_pe_po_f = A.reshape(N, 4, 4), T_to_w.reshape(N, 4, 4), T_pe_po.reshape(N, 4, 4)
+    A_f = A.reshape(N, 4, 4)
+    T_to_w_f, T_pe_po_f = gap_fn.T_to_w.reshape(N, 4, 4), gap_fn.T_pe_po.reshape(N, 4, 4)
     delta = (E[..., :3, 3] - A[..., :3, 3]).reshape(N, 3)
     length = delta.norm(dim=-1)
     # the gap of a translated point set is Lipschitz with sqrt(L^2 + 1) (L the interpolant's,
@@ -521,16 +511,10 @@ def line_contact(
     all_rows = torch.arange(N)
     u_detail = torch.where(hit, hi, u_best)
     T_detail = at(u_detail, all_rows).reshape(*lead, 4, 4)
-    g_d, c_to, n_to, T_to_po = gap_fn(T_detail[..., None, :, :], detail=True)
-    g_d, c_to, n_to, T_to_po = g_d[..., 0], c_to[..., 0, :], n_to[..., 0, :], T_to_po[..., 0, :, :]
     hit = hit.reshape(lead)
     s_stop = torch.where(hit, hi.reshape(lead), torch.ones_like(hi).reshape(lead))
     T_stop = torch.where(hit[..., None, None], T_detail, E)
-    c_w = geo.transform_points(T_w_to, c_to[..., None, :])[..., 0, :]
-    n_w = geo.transform_vectors(T_w_to, n_to[..., None, :])[..., 0, :]
-    c_po = geo.transform_points(geo.invert(T_to_po), c_to[..., None, :])[..., 0, :]
-    distance = torch.where(hit, g_d, best.reshape(lead))
-    return StrokeContact(hit, s_stop, T_stop, c_w, n_w, c_to, c_po, distance)
+    return _contact(gap_fn, T_w_to, T_detail, hit, s_stop, T_stop, best.reshape(lead))
 
 
 def push_direction(direction: torch.Tensor, normal: torch.Tensor, mu: float) -> torch.Tensor:

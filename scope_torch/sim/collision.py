@@ -104,6 +104,30 @@ def _pad_groups(gid: torch.Tensor, G: int) -> torch.Tensor:
     return out
 
 
+def _group_spheres(
+    points: torch.Tensor, groups: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The groups ``(G, L)`` (indices padded with -1) of ``points (..., N, 3)``: their points
+    ``(..., G, L, 3)`` (a padding slot repeats point 0), bounding-sphere centres ``(..., G, 3)``
+    (the members' mean) and radii ``(..., G)`` (the largest member distance)."""
+    valid = groups >= 0
+    gp = points[..., groups.clamp_min(0), :]
+    w = valid.to(points)[..., None]
+    gc = (gp * w).sum(-2) / w.sum(-2).clamp_min(1)
+    gr = torch.where(valid, (gp - gc[..., None, :]).norm(dim=-1), 0.0).amax(-1)
+    return gp, gc, gr
+
+
+def _mark_inside(out, rows, T, p, kind, size, shrink: float, valid) -> torch.Tensor:
+    """Set ``out[rows[k]]`` where a valid point of ``p (K, L, 3)``, placed by ``T (K, 4, 4)``
+    in its primitive's frame, lies inside that primitive (``kind (K,)``, ``size (K, 3)``);
+    returns ``out``."""
+    pl = torch.einsum("kij,klj->kli", T[:, :3, :3], p) + T[:, None, :3, 3]
+    inside = _inside_local(pl.transpose(0, 1), kind, size, shrink).T & valid  # (K, L)
+    out[rows[inside.any(-1)]] = True
+    return out
+
+
 def point_groups(points: torch.Tensor, cell: float = 0.02) -> torch.Tensor:
     """``(G, L)`` groups of the points ``(N, 3)`` by cubic cells of side ``cell`` (m), as
     indices padded with -1 (the grouping :func:`any_point_in_primitives` culls with)."""
@@ -145,10 +169,7 @@ def any_point_in_primitives(
     if groups is None:
         groups = point_groups(points[0])
     valid = groups >= 0
-    gp = points[:, groups.clamp_min(0)]  # (B, G, L, 3)
-    w = valid.to(points)[None, :, :, None]
-    gc = (gp * w).sum(2) / w.sum(2).clamp_min(1)  # (B, G, 3)
-    gr = torch.where(valid[None], (gp - gc[:, :, None]).norm(dim=-1), 0.0).amax(-1)  # (B, G)
+    gp, gc, gr = _group_spheres(points, groups)  # (B, G, L, 3), (B, G, 3), (B, G)
     R_t = T[..., :3, :3]
     pc = -(R_t.transpose(-1, -2) @ T[..., :3, 3:])[..., 0]  # (B or 1, M, 3) primitive origins
     pr = _bounding_radius(kind, size.to(points)) + max(-shrink, 0.0)  # (M,)
@@ -159,10 +180,7 @@ def any_point_in_primitives(
         return out
     Tm = T[b if Bt > 1 else torch.zeros_like(b), m]  # (K, 4, 4)
     p = gp[b if Bp > 1 else torch.zeros_like(b), g]  # (K, L, 3)
-    pl = torch.einsum("kij,klj->kli", Tm[:, :3, :3], p) + Tm[:, None, :3, 3]
-    inside = _inside_local(pl.transpose(0, 1), kind[m], size[m], shrink).T & valid[g]  # (K, L)
-    out[b[inside.any(-1)]] = True
-    return out
+    return _mark_inside(out, b, Tm, p, kind[m], size[m], shrink, valid[g])
 
 
 def _distance_local(p: torch.Tensor, kind: torch.Tensor, size: torch.Tensor, shrink: float):
@@ -206,10 +224,7 @@ def any_placed_point_in_primitives(
     if groups is None:
         groups = point_groups(points)
     valid = groups >= 0
-    gp = points[groups.clamp_min(0)]  # (G, L, 3)
-    w = valid.to(points)[..., None]
-    gc = (gp * w).sum(1) / w.sum(1).clamp_min(1)  # (G, 3)
-    gr = torch.where(valid, (gp - gc[:, None]).norm(dim=-1), 0.0).amax(-1)  # (G,)
+    gp, gc, gr = _group_spheres(points, groups)  # (G, L, 3), (G, 3), (G,)
     Tf = T_frame_points.to(points)
     T = T_prim_frame.to(points)
     # level 0: the whole set's sphere against each primitive, per placement: its centre's
@@ -230,11 +245,7 @@ def any_placed_point_in_primitives(
     if len(k) == 0:
         return out
     b, m = b[k], m[k]
-    A = Ab[k]
-    pl = torch.einsum("kij,klj->kli", A[:, :3, :3], gp[g]) + A[:, None, :3, 3]
-    inside = _inside_local(pl.transpose(0, 1), kind[m], size[m], shrink).T & valid[g]  # (K, L)
-    out[b[inside.any(-1)]] = True
-    return out
+    return _mark_inside(out, b, Ab[k], gp[g], kind[m], size[m], shrink, valid[g])
 
 
 def collision_report(

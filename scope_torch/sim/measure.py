@@ -197,6 +197,31 @@ def _series_common(win: nz.WindowConfig) -> dict[str, torch.Tensor]:
     }
 
 
+def _measurement(
+    w_series, bias, Sigma, tau_series, series, win, sample_index, T_w_ee, q, obj, width
+) -> ArmMeasurement:
+    """The :class:`ArmMeasurement` of one arm's simulated window: the wrench (``w_series``
+    less ``bias``) and the external joint torques (``tau_series`` less their steady mean) as
+    :func:`~scope_torch.sim.noise.reduce_window` reads them, ``series`` (the arm's own) after
+    the time axis and the window's phases."""
+    wrench = nz.reduce_window(w_series, bias, win, sample_index)
+    tau_bias = tau_series[win.steady[0] : win.steady[1]].mean(0)
+    tau_ext = nz.reduce_window(tau_series, tau_bias, win, sample_index)
+    series = {**_series_common(win), **series}
+    if sample_index is not None:
+        series["sample_index"] = torch.tensor(sample_index)
+    return ArmMeasurement(
+        T_world_ee=T_w_ee,
+        wrench=wrench,
+        wrench_cov=Sigma,
+        object=obj,
+        gripper_width=float(width),
+        q=q.clone(),
+        tau_ext=tau_ext,
+        series=series,
+    )
+
+
 def franka_measurement(
     arm: Arm,
     q,
@@ -219,22 +244,9 @@ def franka_measurement(
         d = w_series[a:b] - bias
         Sigma = d.T @ d / (b - a - 1) + torch.diag(noise.floor_var)
         Sigma = 0.5 * (Sigma + Sigma.T)
-    wrench = nz.reduce_window(w_series, bias, win, sample_index)
-    tau_bias = tau_series[win.steady[0] : win.steady[1]].mean(0)
-    tau_ext = nz.reduce_window(tau_series, tau_bias, win, sample_index)
-    series = _series_common(win)
-    series.update({"wrench": w_series, "tau": tau_series, "bias": bias})
-    if sample_index is not None:
-        series["sample_index"] = torch.tensor(sample_index)
-    return ArmMeasurement(
-        T_world_ee=T_w_ee,
-        wrench=wrench,
-        wrench_cov=Sigma,
-        object=obj,
-        gripper_width=float(width),
-        q=q.clone(),
-        tau_ext=tau_ext,
-        series=series,
+    series = {"wrench": w_series, "tau": tau_series, "bias": bias}
+    return _measurement(
+        w_series, bias, Sigma, tau_series, series, win, sample_index, T_w_ee, q, obj, width
     )
 
 
@@ -279,30 +291,15 @@ def ati_measurement(
         A = geo.wrench_adjoint(T_e_s)
         Sigma = A @ torch.diag(var_s) @ A.T + torch.diag(noise.floor_var)
         Sigma = 0.5 * (Sigma + Sigma.T)
-    wrench = nz.reduce_window(w_series, bias, win, sample_index)
     # the Franka's own joint torques of the poking arm (not used for its wrench)
     tau_series = nz.simulate_joint_torques(tau_true, win, noise, g)
-    tau_bias = tau_series[win.steady[0] : win.steady[1]].mean(0)
-    tau_ext = nz.reduce_window(tau_series, tau_bias, win, sample_index)
-    series = _series_common(win)
-    series.update(
-        {
-            "wrench": w_series,
-            "wrench_sensor": s_series,
-            "T_ee_sensor": T_e_s,
-            "bias": bias,
-            "tau": tau_series,
-        }
-    )
-    if sample_index is not None:
-        series["sample_index"] = torch.tensor(sample_index)
-    return ArmMeasurement(
-        T_world_ee=T_w_ee,
-        wrench=wrench,
-        wrench_cov=Sigma,
-        object=obj,
-        gripper_width=float(width),
-        q=q.clone(),
-        tau_ext=tau_ext,
-        series=series,
+    series = {
+        "wrench": w_series,
+        "wrench_sensor": s_series,
+        "T_ee_sensor": T_e_s,
+        "bias": bias,
+        "tau": tau_series,
+    }
+    return _measurement(
+        w_series, bias, Sigma, tau_series, series, win, sample_index, T_w_ee, q, obj, width
     )
