@@ -18,6 +18,8 @@ from torch import Tensor
 
 __all__ = [
     "as_tensor",
+    "as_tensors",
+    "batch_shape",
     "check_finite",
     "check_weight",
     "needs_grad",
@@ -46,13 +48,29 @@ def same_kind(ref: Tensor, ref_name: str, **others: Tensor | None) -> None:
             raise ValueError(f"{name} is on {t.device} but {ref_name} is on {ref.device}")
 
 
-def check_finite(name: str, t: Tensor | None) -> None:
-    # one reduction: NaN/inf make the sum non-finite (an overflowing sum of finite values is
-    # re-checked elementwise)
-    if t is None or t.numel() == 0 or bool(torch.isfinite(t.sum())):
-        return
-    if not bool(torch.isfinite(t).all()):
-        raise ValueError(f"{name} contains NaN or inf")
+def as_tensors(**named) -> tuple[Tensor, ...]:
+    """:func:`as_tensor` of each named argument, in order."""
+    return tuple(as_tensor(x, name) for name, x in named.items())
+
+
+def check_finite(**named: Tensor | None) -> None:
+    """ValueError naming the first of the tensors that holds a NaN or inf."""
+    for name, t in named.items():
+        # one reduction: NaN/inf make the sum non-finite (an overflowing sum of finite values
+        # is re-checked elementwise)
+        if t is None or t.numel() == 0 or bool(torch.isfinite(t.sum())):
+            continue
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} contains NaN or inf")
+
+
+def batch_shape(**shapes) -> torch.Size:
+    """The broadcast of the named batch shapes; ValueError naming them where they do not."""
+    try:
+        return torch.broadcast_shapes(*shapes.values())
+    except RuntimeError as exc:
+        names = ", ".join(shapes)
+        raise ValueError(f"batch dimensions of {names} do not broadcast: {exc}") from None
 
 
 def weight_is_full(weight: Tensor, m: int, weight_kind: str) -> bool:
@@ -75,7 +93,7 @@ def check_weight(weight: Tensor, m: int, full: bool, check: bool) -> None:
         raise ValueError(f"weight must be (..., {m}) or (..., {m}, {m}), got {tuple(weight.shape)}")
     if not check:
         return
-    check_finite("weight", weight)
+    check_finite(weight=weight)
     if not full:
         if weight.numel() and not bool(weight.amin() > 0):
             raise ValueError("weight (diagonal of W) must be strictly positive")

@@ -31,6 +31,8 @@ from torch import Tensor
 
 from ._tensor_checks import (
     as_tensor,
+    as_tensors,
+    batch_shape,
     check_finite,
     check_weight,
     needs_grad,
@@ -139,8 +141,7 @@ def contact_wrench_basis(R: Tensor, p: Tensor) -> Tensor:
     torque about the measurement frame's origin), where ``R (..., 3, 3)`` rotates contact-frame
     vectors into the measurement frame and ``p (..., 3)`` is the contact point in it.
     """
-    R = as_tensor(R, "R")
-    p = as_tensor(p, "p")
+    R, p = as_tensors(R=R, p=p)
     same_kind(R, "R", p=p)
     if R.ndim < 2 or tuple(R.shape[-2:]) != (3, 3):
         raise ValueError(f"R must be (..., 3, 3), got {tuple(R.shape)}")
@@ -676,9 +677,7 @@ def cone_nnls(
     have full column rank (``M`` positive definite); a numerically singular ``M`` drops the
     interior candidate (the result stays feasible). ``N_f < 3`` falls back to :func:`nnls`.
     """
-    G = as_tensor(G, "G")
-    w = as_tensor(w, "w")
-    weight = as_tensor(weight, "weight")
+    G, w, weight = as_tensors(G=G, w=w, weight=weight)
     same_kind(G, "G", w=w, weight=weight)
     if G.ndim < 2 or G.shape[-1] != 3:
         raise ValueError(f"G must be (..., 6, 3), got {tuple(G.shape)}")
@@ -691,16 +690,10 @@ def cone_nnls(
     check_weight(weight, m, full, check)
     N = E.shape[-1]
     e_batch = E.shape[:-2]
-    try:
-        batch = torch.broadcast_shapes(
-            G.shape[:-2], w.shape[:-1], weight.shape[: weight.ndim - (2 if full else 1)], e_batch
-        )
-    except RuntimeError as exc:
-        raise ValueError(f"batch dimensions of G, E, w, weight do not broadcast: {exc}") from None
+    w_batch = weight.shape[: weight.ndim - (2 if full else 1)]
+    batch = batch_shape(G=G.shape[:-2], E=e_batch, w=w.shape[:-1], weight=w_batch)
     if check:
-        check_finite("G", G)
-        check_finite("E", E)
-        check_finite("w", w)
+        check_finite(G=G, E=E, w=w)
     if full:
         Lt = whiten_full(weight)
         G = Lt @ G
@@ -819,10 +812,7 @@ def cone_nnls_from_frame(
     because the residual and the certificate need ``G`` anyway.) A full ``W`` or per-problem
     edges go through :func:`contact_wrench_basis` and :func:`cone_nnls`.
     """
-    R = as_tensor(R, "R")
-    p = as_tensor(p, "p")
-    w = as_tensor(w, "w")
-    weight = as_tensor(weight, "weight")
+    R, p, w, weight = as_tensors(R=R, p=p, w=w, weight=weight)
     same_kind(R, "R", p=p, w=w, weight=weight)
     if R.ndim < 2 or tuple(R.shape[-2:]) != (3, 3):
         raise ValueError(f"R must be (..., 3, 3), got {tuple(R.shape)}")
@@ -844,15 +834,9 @@ def cone_nnls_from_frame(
             certify=certify,
         )
     check_weight(weight, 6, False, check)
-    try:
-        batch = torch.broadcast_shapes(R.shape[:-2], p.shape[:-1], w.shape[:-1], weight.shape[:-1])
-    except RuntimeError as exc:
-        raise ValueError(f"batch dimensions of R, p, w, weight do not broadcast: {exc}") from None
+    batch = batch_shape(R=R.shape[:-2], p=p.shape[:-1], w=w.shape[:-1], weight=weight.shape[:-1])
     if check:
-        check_finite("R", R)
-        check_finite("p", p)
-        check_finite("E", E)
-        check_finite("w", w)
+        check_finite(R=R, p=p, E=E, w=w)
     N = E.shape[-1]
     B = math.prod(batch)
     Rf = R.expand(*batch, 3, 3).reshape(B, 9)

@@ -34,6 +34,8 @@ from torch import Tensor
 
 from ._tensor_checks import (
     as_tensor,
+    as_tensors,
+    batch_shape,
     check_finite,
     check_weight,
     needs_grad,
@@ -228,8 +230,7 @@ def nnls(
     differentiable solve, so gradients of ``cost`` (envelope theorem) and of ``x`` (implicit
     differentiation on the active set) flow to ``A``, ``b`` and ``weight``.
     """
-    A = as_tensor(A, "A")
-    b = as_tensor(b, "b")
+    A, b = as_tensors(A=A, b=b)
     if weight is not None:
         weight = as_tensor(weight, "weight")
     same_kind(A, "A", b=b, weight=weight)
@@ -241,17 +242,10 @@ def nnls(
     full = weight is not None and weight_is_full(weight, m, weight_kind)
     if weight is not None:
         check_weight(weight, m, full, check)
-    try:
-        batch = torch.broadcast_shapes(
-            A.shape[:-2],
-            b.shape[:-1],
-            () if weight is None else weight.shape[: weight.ndim - (2 if full else 1)],
-        )
-    except RuntimeError as exc:
-        raise ValueError(f"batch dimensions of A, b and weight do not broadcast: {exc}") from None
+    w_batch = () if weight is None else weight.shape[: weight.ndim - (2 if full else 1)]
+    batch = batch_shape(A=A.shape[:-2], b=b.shape[:-1], weight=w_batch)
     if check:
-        check_finite("A", A)
-        check_finite("b", b)
+        check_finite(A=A, b=b)
     if max_iter is None:
         max_iter = max(30, 6 * n)
 

@@ -65,16 +65,7 @@ def save_events(path: str | Path, event: ContactEvent) -> None:
     """
     arrays: dict[str, np.ndarray] = {"format_version": np.array(FORMAT_VERSION)}
     for arm in ARMS:
-        m: ArmMeasurement = getattr(event, arm)
-        for f in fields(m):
-            v = getattr(m, f.name)
-            if f.name == "object":
-                arrays[f"{arm}/object"] = np.array(object_ref(v))
-            elif f.name == "series":
-                for k, s in (v or {}).items():
-                    arrays[f"{arm}/series/{k}"] = torch.as_tensor(s).detach().cpu().numpy()
-            elif v is not None:
-                arrays[f"{arm}/{f.name}"] = v.detach().cpu().numpy()
+        arrays.update(_arm_arrays(arm, getattr(event, arm)))
     if event.truth is not None:
         for k in ARMS:
             arrays[f"truth/T_ee_obj/{k}"] = event.truth.T_ee_obj[k].detach().cpu().numpy()
@@ -94,6 +85,51 @@ def _required_width(data: dict, key: str, dtype: torch.dtype, path: Path) -> tor
     return torch.as_tensor(data[key], dtype=dtype)
 
 
+def _read(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of the event file ``path``, checked for this library's format version."""
+    if not path.exists():
+        raise FileNotFoundError(f"event file not found: {path}")
+    with np.load(path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    version = int(data.get("format_version", -1))
+    if version != FORMAT_VERSION:
+        raise ValueError(f"{path}: format_version {version}, this library reads {FORMAT_VERSION}")
+    return data
+
+
+def _need_arm(data: dict, prefix: str, path: Path) -> None:
+    need = [f"{prefix}/{k}" for k in ("T_world_ee", "wrench", "wrench_cov", "object")]
+    missing = [k for k in need if k not in data]
+    if missing:
+        raise ValueError(f"{path}: missing keys {missing}")
+
+
+def _arm_from(data: dict, prefix: str, obj: Any, dtype: torch.dtype, path: Path) -> ArmMeasurement:
+    """The :class:`ArmMeasurement` stored under ``prefix/`` (``obj``: an already loaded model,
+    else the stored reference is loaded)."""
+    if obj is None:
+        from ..objects import load_object
+
+        obj = load_object(str(data[f"{prefix}/object"]))
+    series = {
+        k.split("/", 2)[2]: torch.as_tensor(v)
+        for k, v in data.items()
+        if k.startswith(f"{prefix}/series/")
+    }
+    t = lambda k: None if k not in data else torch.as_tensor(data[k], dtype=dtype)  # noqa: E731
+    return ArmMeasurement(
+        T_world_ee=t(f"{prefix}/T_world_ee"),
+        wrench=t(f"{prefix}/wrench"),
+        wrench_cov=t(f"{prefix}/wrench_cov"),
+        object=obj,
+        gripper_width=_required_width(data, f"{prefix}/gripper_width", dtype, path),
+        q=t(f"{prefix}/q"),
+        tau_ext=t(f"{prefix}/tau_ext"),
+        series=series or None,
+        path=t(f"{prefix}/path"),
+    )
+
+
 def load_events(
     path: str | Path, objects: dict[str, Any] | None = None, dtype: torch.dtype = torch.float64
 ) -> ContactEvent:
@@ -103,41 +139,10 @@ def load_events(
     object reference is passed to :func:`scope_torch.objects.load_object`.
     """
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"event file not found: {path}")
-    with np.load(path, allow_pickle=False) as z:
-        data = {k: z[k] for k in z.files}
-    version = int(data.get("format_version", -1))
-    if version != FORMAT_VERSION:
-        raise ValueError(f"{path}: format_version {version}, this library reads {FORMAT_VERSION}")
-    arms = {}
+    data = _read(path)
     for arm in ARMS:
-        need = [f"{arm}/{k}" for k in ("T_world_ee", "wrench", "wrench_cov", "object")]
-        missing = [k for k in need if k not in data]
-        if missing:
-            raise ValueError(f"{path}: missing keys {missing}")
-        obj = (objects or {}).get(arm)
-        if obj is None:
-            from ..objects import load_object
-
-            obj = load_object(str(data[f"{arm}/object"]))
-        series = {
-            k.split("/", 2)[2]: torch.as_tensor(v)
-            for k, v in data.items()
-            if k.startswith(f"{arm}/series/")
-        }
-        t = lambda k: None if k not in data else torch.as_tensor(data[k], dtype=dtype)  # noqa: E731
-        arms[arm] = ArmMeasurement(
-            T_world_ee=t(f"{arm}/T_world_ee"),
-            wrench=t(f"{arm}/wrench"),
-            wrench_cov=t(f"{arm}/wrench_cov"),
-            object=obj,
-            gripper_width=_required_width(data, f"{arm}/gripper_width", dtype, path),
-            q=t(f"{arm}/q"),
-            tau_ext=t(f"{arm}/tau_ext"),
-            series=series or None,
-            path=t(f"{arm}/path"),
-        )
+        _need_arm(data, arm, path)
+    arms = {arm: _arm_from(data, arm, (objects or {}).get(arm), dtype, path) for arm in ARMS}
     truth = None
     if "truth/contact_point" in data:
         truth = GroundTruth(
@@ -192,39 +197,12 @@ def load_poke_events(
 ) -> PokeEvent:
     """Read a file written by :func:`save_poke_events` (``obj``: an already loaded model)."""
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"event file not found: {path}")
-    with np.load(path, allow_pickle=False) as z:
-        data = {k: z[k] for k in z.files}
-    version = int(data.get("format_version", -1))
-    if version != FORMAT_VERSION:
-        raise ValueError(f"{path}: format_version {version}, this library reads {FORMAT_VERSION}")
+    data = _read(path)
     if str(data.get("kind", "")) != POKE_FORMAT:
         raise ValueError(f"{path} is not a poke-event file (kind {str(data.get('kind'))!r})")
-    need = [f"arm/{k}" for k in ("T_world_ee", "wrench", "wrench_cov", "object")]
-    missing = [k for k in need if k not in data]
-    if missing:
-        raise ValueError(f"{path}: missing keys {missing}")
-    if obj is None:
-        from ..objects import load_object
-
-        obj = load_object(str(data["arm/object"]))
+    _need_arm(data, "arm", path)
+    meas = _arm_from(data, "arm", obj, dtype, path)
     t = lambda k: None if k not in data else torch.as_tensor(data[k], dtype=dtype)  # noqa: E731
-    series = {
-        k.split("/", 2)[2]: torch.as_tensor(v)
-        for k, v in data.items()
-        if k.startswith("arm/series/")
-    }
-    meas = ArmMeasurement(
-        T_world_ee=t("arm/T_world_ee"),
-        wrench=t("arm/wrench"),
-        wrench_cov=t("arm/wrench_cov"),
-        object=obj,
-        gripper_width=_required_width(data, "arm/gripper_width", dtype, path),
-        q=t("arm/q"),
-        tau_ext=t("arm/tau_ext"),
-        series=series or None,
-    )
     truth = None
     if "truth/contact_point" in data:
         truth = PokeTruth(*(t(f"truth/{f.name}") for f in fields(PokeTruth)))

@@ -195,8 +195,8 @@ def _dls(
     max_step: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Clamped damped-least-squares iterations on rows q (M, n) towards Tf (M, 4, 4): the
-    fused kernel where it can run, else :func:`_dls_eager`. Returns q, converged (M,) and the
-    final error norm (M,)."""
+    fused kernel where it can run, else eagerly, converged rows frozen and dropped from later
+    iterations. Returns q, converged (M,) and the final error norm (M,)."""
     if _use_kernel(q, Tf):
         arrays = _chain_arrays(robot, q.dtype)
         if arrays is not None:
@@ -213,25 +213,6 @@ def _dls(
                 float(max_step),
             )
             return q_, ok, err
-    return _dls_eager(robot, q, Tf, lo, hi, tol, max_iter, damping, max_step)
-
-
-def _dls_eager(
-    robot: Any,
-    q: torch.Tensor,
-    Tf: torch.Tensor,
-    lo: torch.Tensor,
-    hi: torch.Tensor,
-    tol: float,
-    max_iter: int,
-    damping: float,
-    max_step: float,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Clamped damped-least-squares iterations on rows q (M, n) towards Tf (M, 4, 4).
-
-    Converged rows are frozen and dropped from later iterations. Returns q, converged
-    (M,) and the final error norm (M,).
-    """
     q = q.clone()
     done = torch.zeros(q.shape[0], dtype=torch.bool, device=q.device)
     eye6 = torch.eye(6, dtype=q.dtype, device=q.device)
