@@ -19,17 +19,15 @@ import torch
 
 from ..losses import LOSS_NAMES
 from ..scope import ScopeConfig
-from .cluster import check_chunkable
 from .common import (
-    TRUTH_PROTOCOLS,
     add_common,
     add_device,
     add_objects,
     add_scope_options,
-    command,
+    add_truth,
+    figure_command,
     formatter,
     options,
-    resolve_device,
     sample_events,
 )
 from .scope_rows import (
@@ -37,7 +35,7 @@ from .scope_rows import (
     PAPER_ABLATION,
     PAPER_ABLATION_STD,
     eval_scope_rows,
-    format_rows,
+    format_table,
     merge_table,
     overrides,
     paper_row,
@@ -133,16 +131,12 @@ merge = merge_table
 def format(res: dict[str, Any]) -> str:  # noqa: A001 - the experiments' common interface
     """The ablation table (paper's layout) with the figures written."""
     o = res["options"]
-    lines = [
+    header = (
         f"SCOPE ablation on the simulator ({res['trials']} trials, seed {res['seed']}, "
         f"{o['threads']} thread(s), {o['device']}, truth {o['truth']}); mean +- std over "
         "trials; the paper's real-robot row (10 trials) below each"
-    ]
-    if o["overrides"]:
-        lines.append(f"config overrides: {o['overrides']}")
-    lines.append(format_rows(res["rows"], lambda r: ", ".join(r["losses"])))
-    lines += [f"figure ({k}): {v}" for k, v in res.get("figures", {}).items()]
-    return "\n".join(lines)
+    )
+    return format_table(header, res, lambda r: ", ".join(r["losses"]))
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -156,13 +150,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     add_common(s)
     add_device(s)
     add_objects(s)
-    s.add_argument(
-        "--truth",
-        choices=sorted(TRUTH_PROTOCOLS),
-        default="box",
-        help="true in-hand poses uniform in the prior box, or the nominal grasp in every trial "
-        "(the paper's protocol)",
-    )
+    add_truth(s)
     add_scope_options(s)
     s.add_argument("--plot", default=None, help="folder for the figures")
     s.set_defaults(func=_cmd)
@@ -170,22 +158,5 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    check_chunkable(args, plot=args.plot)
-    return command(
-        args,
-        sys.modules[__name__],
-        dict(
-            trials=args.trials,
-            seed=args.seed,
-            tool=args.tool,
-            poker=args.poker,
-            truth=args.truth,
-            n_os=args.n_os,
-            n_cs=args.n_cs,
-            n_clp=args.n_clp,
-            n_opp=args.n_opp,
-            plot_dir=args.plot,
-            device=resolve_device(args.device),
-            quiet=args.quiet,
-        ),
-    )
+    names = ("tool", "poker", "truth", "n_os", "n_cs", "n_clp", "n_opp", "quiet")
+    return figure_command(args, sys.modules[__name__], names)

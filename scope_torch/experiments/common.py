@@ -30,8 +30,10 @@ __all__ = [
     "add_device",
     "add_objects",
     "add_scope_options",
+    "add_truth",
     "command",
     "cpu",
+    "figure_command",
     "formatter",
     "generator",
     "json_ready",
@@ -248,6 +250,37 @@ def command(
         print(module.format(res))
     write_json(getattr(args, "json", None), res)
     return 1 if failed else 0
+
+
+def figure_command(
+    args: argparse.Namespace, module: Any, names: tuple[str, ...] = (), **kw: Any
+) -> int:
+    """:func:`command` for an experiment that draws figures (``--plot``, which chunks cannot
+    write): ``module.run`` gets ``trials``, ``seed``, ``plot_dir`` and ``device`` from the common
+    options, the options ``names`` under their own names, and ``kw``."""
+    from .cluster import check_chunkable
+
+    check_chunkable(args, plot=args.plot)
+    kw = dict(
+        trials=args.trials,
+        seed=args.seed,
+        **{n: getattr(args, n) for n in names},
+        **kw,
+        plot_dir=args.plot,
+        device=resolve_device(args.device),
+    )
+    return command(args, module, kw)
+
+
+def add_truth(s: argparse.ArgumentParser) -> None:
+    """``--truth``: one of ``TRUTH_PROTOCOLS``."""
+    s.add_argument(
+        "--truth",
+        choices=sorted(TRUTH_PROTOCOLS),
+        default="box",
+        help="true in-hand poses uniform in the prior box, or the nominal grasp in every trial "
+        "(the paper's protocol)",
+    )
 
 
 def add_device(s: argparse.ArgumentParser) -> None:

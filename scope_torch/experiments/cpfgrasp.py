@@ -19,17 +19,15 @@ import torch
 from .. import sim
 from ..cpf import CPFConfig, CPFGrasp
 from ..objects import known_objects
-from .cluster import check_chunkable
 from .common import (
     add_common,
     add_device,
-    command,
+    figure_command,
     formatter,
     generator,
     on_device,
     options,
     positive_int,
-    resolve_device,
 )
 
 __all__ = ["CONSISTENT_COST", "PAPER_CPFGRASP_MM", "add_parser", "format", "merge", "run"]
@@ -198,21 +196,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    check_chunkable(args, plot=args.plot)
     kw = {}
     if args.n_cs is not None:
         kw["n_steps"] = args.n_cs
     if args.n_clp is not None:
         kw["n_particles"] = args.n_clp
-    return command(
-        args,
-        sys.modules[__name__],
-        dict(
-            trials=args.trials,
-            seed=args.seed,
-            obj=args.object,
-            config=CPFConfig(**kw),
-            plot_dir=args.plot,
-            device=resolve_device(args.device),
-        ),
-    )
+    return figure_command(args, sys.modules[__name__], obj=args.object, config=CPFConfig(**kw))

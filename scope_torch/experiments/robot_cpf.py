@@ -179,21 +179,7 @@ def run(
     mean_err = (bel.mean_point() - x).norm(dim=-1) * 100
     best_err = (bel.best_point() - x).norm(dim=-1) * 100
     map_link = [bel.link_names[int(i)] for i in bel.map_link()]
-    per_link: dict[str, float] = {}
-    per_link_detail: dict[str, dict[str, float]] = {}
-    for ln in links:
-        sel = torch.tensor([t == ln for t in tlinks])
-        if bool(sel.any()):
-            per_link[ln] = float(mean_err[sel].mean())
-            per_link_detail[ln] = {
-                "trials": int(sel.sum()),
-                "mean_error_cm": float(mean_err[sel].mean()),
-                "median_error_cm": float(mean_err[sel].median()),
-                "best_error_cm": float(best_err[sel].mean()),
-                "link_accuracy": float(
-                    np.mean([m == t for m, t, s in zip(map_link, tlinks, sel, strict=True) if s])
-                ),
-            }
+    ok = [m == t for m, t in zip(map_link, tlinks, strict=True)]
     return {
         "trials": trials,
         "seed": seed,
@@ -212,14 +198,8 @@ def run(
         "sigma_tau_mean": sigma_tau.mean(0).tolist(),
         "measurement_error_rms": meas_err.square().mean(0).sqrt().tolist(),
         "links": list(links),
-        "mean_error_cm": float(mean_err.mean()),
-        "median_error_cm": float(mean_err.median()),
-        "std_error_cm": float(mean_err.std()) if trials > 1 else 0.0,
-        "best_particle_error_cm": float(best_err.mean()),
-        "link_accuracy": float(np.mean([m == t for m, t in zip(map_link, tlinks, strict=True)])),
+        **_error_stats(links, tlinks, mean_err, best_err, ok),
         "spread_cm": float(bel.spread().mean() * 100),
-        "per_link": per_link,
-        "per_link_detail": per_link_detail,
         "per_trial": [
             {
                 "link": t,
@@ -237,6 +217,35 @@ def run(
     }
 
 
+def _error_stats(
+    links, trial_links: list[str], mean_err: torch.Tensor, best_err: torch.Tensor, ok: list[bool]
+) -> dict[str, Any]:
+    """The error statistics of trials on ``trial_links`` (their mean / best particle's errors in
+    cm, whether the MAP link was right), over all and per link of ``links``."""
+    per_link: dict[str, float] = {}
+    per_link_detail: dict[str, dict[str, float]] = {}
+    for ln in links:
+        sel = torch.tensor([t == ln for t in trial_links])
+        if bool(sel.any()):
+            per_link[ln] = float(mean_err[sel].mean())
+            per_link_detail[ln] = {
+                "trials": int(sel.sum()),
+                "mean_error_cm": float(mean_err[sel].mean()),
+                "median_error_cm": float(mean_err[sel].median()),
+                "best_error_cm": float(best_err[sel].mean()),
+                "link_accuracy": float(np.mean([o for o, s in zip(ok, sel, strict=True) if s])),
+            }
+    return {
+        "mean_error_cm": float(mean_err.mean()),
+        "median_error_cm": float(mean_err.median()),
+        "std_error_cm": float(mean_err.std()) if len(ok) > 1 else 0.0,
+        "best_particle_error_cm": float(best_err.mean()),
+        "link_accuracy": float(np.mean(ok)),
+        "per_link": per_link,
+        "per_link_detail": per_link_detail,
+    }
+
+
 def merge(done: list[tuple[int, int, dict[str, Any]]]) -> dict[str, Any]:
     """The chunks ``[(first, trials, result)]`` of one run as that run's result: per-trial
     rows concatenated and the statistics recomputed from them (per link too); the per-joint
@@ -249,19 +258,7 @@ def merge(done: list[tuple[int, int, dict[str, Any]]]) -> dict[str, Any]:
     mean_err = torch.tensor([p["mean_error_cm"] for p in per], dtype=torch.float64)
     best_err = torch.tensor([p["best_error_cm"] for p in per], dtype=torch.float64)
     ok = [p["map_link"] == p["link"] for p in per]
-    per_link: dict[str, float] = {}
-    per_link_detail: dict[str, dict[str, float]] = {}
-    for ln in out["links"]:
-        sel = torch.tensor([p["link"] == ln for p in per])
-        if bool(sel.any()):
-            per_link[ln] = float(mean_err[sel].mean())
-            per_link_detail[ln] = {
-                "trials": int(sel.sum()),
-                "mean_error_cm": float(mean_err[sel].mean()),
-                "median_error_cm": float(mean_err[sel].median()),
-                "best_error_cm": float(best_err[sel].mean()),
-                "link_accuracy": float(np.mean([o for o, s in zip(ok, sel, strict=True) if s])),
-            }
+    stats = _error_stats(out["links"], [p["link"] for p in per], mean_err, best_err, ok)
 
     def joint_mean(key: str, square: bool = False) -> list[float]:
         cols = zip(*(r[key] for _, _, r in done), strict=True)
@@ -273,14 +270,8 @@ def merge(done: list[tuple[int, int, dict[str, Any]]]) -> dict[str, Any]:
         trials=n,
         sigma_tau_mean=joint_mean("sigma_tau_mean"),
         measurement_error_rms=joint_mean("measurement_error_rms", square=True),
-        mean_error_cm=float(mean_err.mean()),
-        median_error_cm=float(mean_err.median()),
-        std_error_cm=float(mean_err.std()) if n > 1 else 0.0,
-        best_particle_error_cm=float(best_err.mean()),
-        link_accuracy=float(np.mean(ok)),
+        **stats,
         spread_cm=sum(w * r["spread_cm"] for w, (_, _, r) in zip(ws, done, strict=True)) / n,
-        per_link=per_link,
-        per_link_detail=per_link_detail,
         per_trial=per,
         elapsed_s=sum(r["elapsed_s"] for _, _, r in done),
     )

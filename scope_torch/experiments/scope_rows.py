@@ -276,6 +276,17 @@ def scope_figures(
     }
 
 
+def format_table(header: str, res: dict[str, Any], label: Any) -> str:
+    """An evaluation's text: ``header``, the config overrides (if any), ``res["rows"]`` by
+    :func:`format_rows` with ``label`` and the figures written."""
+    lines = [header]
+    if res["options"]["overrides"]:
+        lines.append(f"config overrides: {res['options']['overrides']}")
+    lines.append(format_rows(res["rows"], label))
+    lines += [f"figure ({k}): {v}" for k, v in res.get("figures", {}).items()]
+    return "\n".join(lines)
+
+
 def format_rows(rows: list[dict[str, Any]], label: Any, width: int = 22) -> str:
     """Rows in the paper's layout (mean +- std per column, E_agg), each followed by the paper's
     row (mean +- std, real robot) where it has one."""

@@ -18,18 +18,16 @@ from typing import Any
 import torch
 
 from ..scope import ScopeConfig
-from .cluster import check_chunkable
 from .common import (
-    TRUTH_PROTOCOLS,
     add_common,
     add_device,
     add_objects,
     add_scope_options,
-    command,
+    add_truth,
+    figure_command,
     formatter,
     options,
     positive_ints,
-    resolve_device,
     sample_events,
 )
 from .scope_rows import (
@@ -39,7 +37,7 @@ from .scope_rows import (
     PAPER_SWEEP_STD,
     eval_scope_rows,
     extended_grid,
-    format_rows,
+    format_table,
     merge_table,
     overrides,
     paper_row,
@@ -158,16 +156,12 @@ def _label(r: dict[str, Any]) -> str:
 def format(res: dict[str, Any]) -> str:  # noqa: A001 - the experiments' common interface
     """The sweep table (paper's layout) with the figures written."""
     o = res["options"]
-    lines = [
+    header = (
         f"SCOPE sweep over N_clp x N_opp on the simulator ({res['trials']} trials, seed "
         f"{res['seed']}, {o['threads']} thread(s), {o['device']}, truth {o['truth']}); the "
         "paper's row below each of its four"
-    ]
-    if o["overrides"]:
-        lines.append(f"config overrides: {o['overrides']}")
-    lines.append(format_rows(res["rows"], _label))
-    lines += [f"figure ({k}): {v}" for k, v in res.get("figures", {}).items()]
-    return "\n".join(lines)
+    )
+    return format_table(header, res, _label)
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -199,13 +193,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="the paper's grid plus N_clp 10..80 at N_opp 10 and N_opp 5..40 at N_clp 20 "
         "(where accuracy saturates)",
     )
-    s.add_argument(
-        "--truth",
-        choices=sorted(TRUTH_PROTOCOLS),
-        default="box",
-        help="true in-hand poses uniform in the prior box, or the nominal grasp in every trial "
-        "(the paper's protocol)",
-    )
+    add_truth(s)
     add_scope_options(s, "n_os", "n_cs")
     s.add_argument("--plot", default=None, help="folder for the figures")
     s.set_defaults(func=_cmd)
@@ -213,23 +201,5 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    check_chunkable(args, plot=args.plot)
-    return command(
-        args,
-        sys.modules[__name__],
-        dict(
-            trials=args.trials,
-            seed=args.seed,
-            n_clp=args.n_clp,
-            n_opp=args.n_opp,
-            extended=args.extended,
-            tool=args.tool,
-            poker=args.poker,
-            truth=args.truth,
-            n_os=args.n_os,
-            n_cs=args.n_cs,
-            plot_dir=args.plot,
-            device=resolve_device(args.device),
-            quiet=args.quiet,
-        ),
-    )
+    names = ("n_clp", "n_opp", "extended", "tool", "poker", "truth", "n_os", "n_cs", "quiet")
+    return figure_command(args, sys.modules[__name__], names)
