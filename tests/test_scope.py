@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import warnings
 
 import pytest
 import torch
@@ -10,6 +11,7 @@ from scope_torch import geometry as geo
 from scope_torch import losses, metrics, sim
 from scope_torch.cpf import NoContactError
 from scope_torch.events import ArmMeasurement, ContactEvent, GroundTruth
+from scope_torch.pose_search import PoseSearchConfig
 from scope_torch.scope import Scope, ScopeConfig, best_pairs
 
 D = torch.float64
@@ -591,6 +593,10 @@ def test_no_contact_error_names_the_arm(event, arm):
 
 
 # ------------------------------------------------------------------------------ soft touches
+#: a short search (the properties tested hold for any search budget)
+SOFT = dict(FAST, search=PoseSearchConfig(iterations=4, chain_steps=40))
+
+
 def _soft(e, arm="tool"):
     """``e`` with ``arm``'s wrench replaced by noise-level values: a whitened force norm of
     0.5 * sqrt(3) < min_force_sigma (3), as when a light push hides in that arm's noise."""
@@ -629,7 +635,7 @@ def test_a_soft_touch_is_used_by_the_search_and_skipped_on_request(touches):
     loss of both touches, recomputed touch by touch); "skip" warns naming it and gives the
     result of the sequence without it; "refuse" raises; alone it is refused."""
     t0, soft = touches[0], _soft(touches[1])
-    cfg = ScopeConfig(**FAST)
+    cfg = ScopeConfig(**SOFT)
     assert not bool(Scope(cfg).cpf.detected(soft.tool)) and bool(
         Scope(cfg).cpf.detected(soft.poker)
     )
@@ -640,7 +646,7 @@ def test_a_soft_touch_is_used_by_the_search_and_skipped_on_request(touches):
     torch.testing.assert_close(used.posterior["score"], both, rtol=1e-6, atol=1e-6)
     assert bool((both > first).all())  # the soft touch's own L_J is in the score (and > 0)
 
-    skip = ScopeConfig(**FAST, soft_touch="skip")
+    skip = ScopeConfig(**SOFT, soft_touch="skip")
     with pytest.warns(UserWarning, match=r"events\[1\].*left out.*soft_touch='skip'"):
         skipped = Scope(skip).run_sequence([t0, soft, touches[2]], seed=2)
     _same_result(skipped, Scope(skip).run_sequence([t0, touches[2]], seed=2))
@@ -649,18 +655,19 @@ def test_a_soft_touch_is_used_by_the_search_and_skipped_on_request(touches):
     assert len(online.events) == 1  # the previous belief, unchanged
 
     with pytest.raises(NoContactError, match=r"no contact on events\[1\]\.tool"):
-        Scope(ScopeConfig(**FAST, soft_touch="refuse")).run_sequence([t0, soft], seed=2)
+        Scope(ScopeConfig(**SOFT, soft_touch="refuse")).run_sequence([t0, soft], seed=2)
     for policy in ("use", "skip"):  # the paper's SCOPE needs both arms' wrenches
         with pytest.raises(NoContactError, match=r"no contact on event\.tool"):
-            Scope(ScopeConfig(**FAST, soft_touch=policy)).run(soft, seed=2)
-        with pytest.raises(NoContactError):
-            Scope(ScopeConfig(**FAST, soft_touch=policy)).run_sequence([soft], seed=2)
+            Scope(ScopeConfig(**SOFT, soft_touch=policy)).run(soft, seed=2)
+        with pytest.raises(NoContactError), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "skip" first warns that it leaves it out
+            Scope(ScopeConfig(**SOFT, soft_touch=policy)).run_sequence([soft], seed=2)
 
 
 def test_a_soft_first_touch_and_a_touch_neither_arm_detects(touches):
     """The soft touch may come first (the filter scores it by its geometry, the next touch
     completes it); a hit neither arm detects is left out with a warning."""
-    cfg = ScopeConfig(**FAST)
+    cfg = ScopeConfig(**SOFT)
     soft = _soft(touches[0], "poker")
     r = Scope(cfg).run_sequence([soft, touches[1]], seed=5)
     assert len(r.events) == 2 and bool(r.posterior["used"])
@@ -669,7 +676,10 @@ def test_a_soft_first_touch_and_a_touch_neither_arm_detects(touches):
     with pytest.warns(UserWarning, match=r"events\[1\].*neither arm.*left out"):
         r2 = Scope(cfg).run_sequence([touches[0], dead, touches[1]], seed=5)
     _same_result(r2, Scope(cfg).run_sequence([touches[0], touches[1]], seed=5))
-    with pytest.raises(NoContactError, match="no touch of the sequence is usable"):
+    with (
+        pytest.warns(UserWarning, match="left out"),
+        pytest.raises(NoContactError, match="no touch of the sequence is usable"),
+    ):
         Scope(cfg).run_sequence([dead, dead], seed=5)
 
 
@@ -677,7 +687,7 @@ def test_a_soft_touch_in_one_trial_of_a_batch(touches):
     """Batched trials may differ: the soft touch is scored as such in its trial only."""
     from scope_torch.events import stack_events
 
-    cfg = ScopeConfig(**FAST)
+    cfg = ScopeConfig(**SOFT)
     seq = [stack_events([touches[0], touches[2]]), stack_events([touches[1], _soft(touches[1])])]
     r = Scope(cfg).run_sequence(seq, seed=1)
     assert r.posterior["used"].tolist() == [True, True]

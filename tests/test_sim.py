@@ -12,14 +12,9 @@ from scipy import stats
 
 from scope_torch import geometry as geo
 from scope_torch import sim
-from scope_torch.events import (
-    check_covariance,
-    load_events,
-    load_poke_events,
-    save_events,
-    save_poke_events,
-)
+from scope_torch.events import check_covariance
 from scope_torch.grasp import finger_penetration, grasp_valid
+from scope_torch.io.npz import load_events, load_poke_events, save_events, save_poke_events
 from scope_torch.sim._common import load_rig_cached, rig_arms
 from scope_torch.sim.measure import wrench_map
 
