@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,10 @@ __all__ = [
     "plot_rows",
     "plot_saturation",
     "plot_scaling",
+    "plot_touch_sequence",
+    "plot_touches",
     "true_xzt",
+    "weighted_quantiles",
     "xzt_errors",
 ]
 
@@ -47,33 +51,70 @@ def particle_errors(
     return trans, rot
 
 
+#: the shaded band of an error's convergence: these weighted quantiles (95 % of the weight)
+BAND = (0.025, 0.975)
+
+
+def weighted_quantiles(x: torch.Tensor, w: torch.Tensor, q: Any) -> torch.Tensor:
+    """Weighted quantiles ``(len(q),)`` of the values ``x (N,)`` with weights ``w (N,) >= 0``
+    (normalised here): the inverse of the weighted distribution function, for each ``q`` the
+    smallest value whose cumulative weight reaches it (equal weights: numpy's
+    ``method="inverted_cdf"``). Values of negligible weight do not move the quantiles, and
+    quantiles of values >= 0 are >= 0, unlike a mean minus two sd."""
+    x = torch.as_tensor(x, dtype=torch.float64).reshape(-1)
+    w = torch.as_tensor(w, dtype=torch.float64).reshape(-1)
+    if x.shape != w.shape or x.numel() == 0:
+        raise ValueError(
+            f"x and w must be (N,) with N >= 1, got {tuple(x.shape)} and {tuple(w.shape)}"
+        )
+    if not bool((w >= 0).all()) or not float(w.sum()) > 0:
+        raise ValueError("w must be >= 0 with a positive sum")
+    qt = torch.as_tensor(q, dtype=torch.float64).reshape(-1)
+    if not bool(((qt >= 0) & (qt <= 1)).all()):
+        raise ValueError(f"q must lie in [0, 1], got {qt.tolist()}")
+    order = x.argsort()
+    cw = (w[order] / w.sum()).cumsum(0)
+    i = torch.searchsorted(cw, qt).clamp(max=x.numel() - 1)
+    return x[order][i]
+
+
 def plot_convergence(result: Any, truth: Any, path: str | Path) -> Path:
-    """The paper's convergence plot: weighted mean error per iteration with +-2 sigma bands."""
+    """The paper's convergence plot for one trial: per SCOPE iteration each object's error over
+    the kept pose pairs, the weighted median as a line and the weighted 2.5-97.5 % quantiles
+    (:data:`BAND`) shaded; errors are >= 0, so are the bands. A star after the last iteration:
+    the error of the result's estimate (the posterior mean where the several-touch search's
+    chains ran, which the filter's iterations do not show). ``truth``: anything with
+    ``T_ee_obj = {"poker", "tool"}`` (a GroundTruth, a touch rig's truth)."""
+    from .metrics import pose_errors
+
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    its = range(1, len(result.history) + 1)
+    its = list(range(1, len(result.history) + 1))
+    err = pose_errors(result, truth.T_ee_obj)
     for ax, unit in zip(axes, ("trans", "rot"), strict=True):
         for k, color in (("poker", "tab:blue"), ("tool", "tab:orange")):
-            means, stds = [], []
+            qs = []
             for h in result.history:
                 tr, rt = particle_errors(h[f"xzt_{k}"], result.nominal[k], truth.T_ee_obj[k])
                 e = tr if unit == "trans" else rt
-                w = h["weights"]
-                m = (w * e).sum(-1)
-                s = ((w * (e - m[..., None]) ** 2).sum(-1)).sqrt()
-                means.append(float(m))
-                stds.append(float(s))
-            mt, st = torch.tensor(means), torch.tensor(stds)
-            label = k if k == "poker" else "tool"
-            ax.plot(list(its), means, color=color, label=label)
-            ax.fill_between(
-                list(its), (mt - 2 * st).tolist(), (mt + 2 * st).tolist(), color=color, alpha=0.2
-            )
-        ax.set_xlabel("SCOPE iteration")
+                qs.append(weighted_quantiles(e, h["weights"], (BAND[0], 0.5, BAND[1])))
+            lo, med, hi = torch.stack(qs, -1).clamp(min=0)
+            ax.plot(its, med.tolist(), color=color, label=k)
+            ax.fill_between(its, lo.tolist(), hi.tolist(), color=color, alpha=0.2)
+            e_est = float(err[k]["trans_cm" if unit == "trans" else "rot_deg"])
+            ax.plot([its[-1] + 1], [e_est], "*", color=color, ms=11)
+        ax.set_xticks(its + [its[-1] + 1])
+        ax.set_xticklabels([str(i) for i in its] + ["est."])
+        ax.set_xlabel("SCOPE iteration (est.: the result's estimate)")
         ax.set_ylabel("translation error (cm)" if unit == "trans" else "rotation error (deg)")
+        ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
         ax.legend()
-    fig.suptitle("SCOPE convergence: weighted mean error, +-2 sigma shaded")
+    fig.suptitle(
+        f"SCOPE convergence ({len(result.events) or 1} touch(es)): weighted median error of the "
+        "kept pairs, 2.5-97.5 % weighted quantiles shaded",
+        fontsize=10,
+    )
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=120)
@@ -238,8 +279,9 @@ def plot_results(
 ) -> Path:
     """The paper's results figure for a batched SCOPE run over several trials.
 
-    Top: weighted mean translation and rotation error per iteration with +-2 sigma shaded, for
-    both objects, of trial ``trial``. Bottom: the signed error in ``[x, z, theta]_E`` of every
+    Top: weighted median translation and rotation error per iteration with the weighted
+    2.5-97.5 % quantiles shaded (errors are >= 0, so are the bands), for both objects, of trial
+    ``trial``. Bottom: the signed error in ``[x, z, theta]_E`` of every
     pose particle per iteration (dots; line: weighted mean; band: +-2 sigma) with the initial
     distribution (the spread of the initial particles) shaded in grey. Right: L_C against the
     translation error of each kept pose pair after SCOPE, over all trials.
@@ -265,23 +307,24 @@ def plot_results(
     ):
         ax = fig.add_subplot(left[0, 3 * col : 3 * col + 3])
         for k in ("poker", "tool"):
-            its, means, stds = [], [], []
+            its, qs = [], []
             for i, x, w in _iterations(result, init, k, tr):
                 t_err, r_err = particle_errors(x, result.nominal[k], truth_t.T_ee_obj[k])
-                m, s = _weighted_stats(t_err if unit == "trans" else r_err, w)
+                e = t_err if unit == "trans" else r_err
+                qs.append(weighted_quantiles(e, w, (BAND[0], 0.5, BAND[1])))
                 its.append(i)
-                means.append(m)
-                stds.append(s)
-            mt, st = torch.tensor(means), torch.tensor(stds)
-            ax.plot(its, means, color=_COLORS[k], marker="o", ms=3, label=_LABELS[k])
-            lo = (mt - 2 * st).clamp(min=0)
-            ax.fill_between(its, lo.tolist(), (mt + 2 * st).tolist(), color=_COLORS[k], alpha=0.2)
+            lo, med, hi = torch.stack(qs, -1).clamp(min=0)
+            ax.plot(its, med.tolist(), color=_COLORS[k], marker="o", ms=3, label=_LABELS[k])
+            ax.fill_between(its, lo.tolist(), hi.tolist(), color=_COLORS[k], alpha=0.2)
         ax.set_xlabel("SCOPE iteration (0: initial particles)" if init else "SCOPE iteration")
         ax.set_ylabel(ylabel)
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=9)
-        ax.set_title(f"weighted mean error, +-2 sigma shaded (trial {trial})", fontsize=10)
+        ax.set_title(
+            f"weighted median error, 2.5-97.5 % quantiles (trial {trial})",
+            fontsize=10,
+        )
 
     # bottom: per-component signed errors with the initial distribution in grey
     names = ("x_E error (cm)", "z_E error (cm)", "theta error (deg)")
@@ -724,77 +767,163 @@ def plot_touches(res: dict[str, Any], path: str | Path) -> Path:
     return out
 
 
+def _outline_cm(lines: list[Any], xzt: torch.Tensor) -> list[tuple[list[float], list[float]]]:
+    """The hand-plane outlines ``lines`` (nominal grasp, m) moved by the pose ``xzt``: (x, z)
+    lists in cm."""
+    T = geo.se2_to_matrix(xzt.to(torch.float64))
+    out = []
+    for ln in lines:
+        q = torch.tensor(ln, dtype=torch.float64)
+        p3 = torch.stack((q[:, 0], torch.zeros(len(q), dtype=q.dtype), q[:, 1]), -1)
+        pe = 100 * geo.transform_points(T, p3)
+        out.append((pe[:, 0].tolist(), pe[:, 2].tolist()))
+    return out
+
+
+#: the drawn approach of a poke: its last this many cm before the target (projected)
+POKE_ARROW_CM = 2.5
+
+
 def plot_touch_sequence(
-    results: list[Any], truth_T_ee_obj: dict[str, torch.Tensor], chosen: list[Any], path: str | Path
+    results: list[Any],
+    truth_T_ee_obj: dict[str, torch.Tensor],
+    chosen: list[Any],
+    path: str | Path,
+    aimed_at: list[torch.Tensor | None] | None = None,
 ) -> Path:
     """Several touches of one trial, a row per touch: the kept pose pairs of both objects drawn
     as outlines in their hand planes (coloured by weight, as the paper's first figure), the true
-    pose in black, and on the tool's plane the poke of that touch (its target, an arrow along
-    its approach; ``chosen[k]``: a single TouchCandidates entry, or None for the standard first
-    poke); each title gives the touch's E_agg."""
+    pose in black, and on the tool's plane the poke of that touch (``chosen[k]``: a single
+    TouchCandidates entry, e.g. the rig's first poke, a planned one; None draws none): its
+    target (red star) and the last :data:`POKE_ARROW_CM` cm of its approach projected onto the
+    plane (red arrow; a poke along the plane's normal shows as a ring around the star), the
+    earlier touches' targets as grey circles. ``aimed_at[k]``: the tool pose ``(x, z,
+    theta)`` the poke was aimed at (the nominal grasp's zeros for the rig's pokes, the belief
+    mean before the touch for a planned one), drawn dashed. Each column's limits hold
+    everything drawn in it, outlines, targets and arrows of every row; the titles give the
+    touch's errors and E_agg."""
     from .metrics import pose_errors
 
     plt = _plt()
     n = len(results)
-    fig, axes = plt.subplots(n, 2, figsize=(10, 3.6 * n), squeeze=False)
+    if n == 0 or len(chosen) != n:
+        raise ValueError(
+            f"plot_touch_sequence needs one chosen poke (or None) per result, got {len(chosen)} "
+            f"for {n} results"
+        )
+    if aimed_at is not None and len(aimed_at) != n:
+        raise ValueError(
+            f"aimed_at needs one pose (or None) per result, got {len(aimed_at)} for {n} results"
+        )
     cmap = plt.get_cmap("plasma_r")
-    lines = {}
-    for k in ("poker", "tool"):
-        ev = results[0].events[0]
-        lines[k] = _silhouette_lines(getattr(ev, k).object, results[0].nominal[k])
-
-    def outline(ax, xzt, color, alpha, lw, k):
-        T = geo.se2_to_matrix(xzt.to(torch.float64))
-        for ln in lines[k]:
-            q = torch.tensor(ln, dtype=torch.float64)
-            p3 = torch.stack((q[:, 0], torch.zeros(len(q), dtype=q.dtype), q[:, 1]), -1)
-            pe = geo.transform_points(T, p3)
-            ax.plot(
-                (100 * pe[:, 0]).tolist(),
-                (100 * pe[:, 2]).tolist(),
-                color=color,
-                alpha=alpha,
-                lw=lw,
-            )
-
-    for row, res in enumerate(results):
-        err = pose_errors(res, truth_T_ee_obj)
-        for col, k in enumerate(("poker", "tool")):
-            ax = axes[row, col]
+    objs = ("poker", "tool")
+    ev0 = results[0].events[0]
+    lines = {k: _silhouette_lines(getattr(ev0, k).object, results[0].nominal[k]) for k in objs}
+    # what each panel draws, in cm, so that the limits can hold all of it
+    panels: list[dict[str, Any]] = []
+    xs: dict[str, list[float]] = {k: [] for k in objs}
+    zs: dict[str, list[float]] = {k: [] for k in objs}
+    for res in results:
+        row = {}
+        for k in objs:
             p = res.poses[k]
-            w = p.weights / p.weights.max()
-            for i in range(p.xzt.shape[-2]):
-                outline(
-                    ax, p.xzt[i], cmap(0.3 + 0.7 * float(w[i])), 0.3 + 0.6 * float(w[i]), 1.0, k
-                )
+            w = (p.weights / p.weights.max()).tolist()
+            pairs = [(_outline_cm(lines[k], p.xzt[i]), w[i]) for i in range(p.xzt.shape[-2])]
             x_true = geo.matrix_to_se2(
                 truth_T_ee_obj[k].to(torch.float64)
                 @ torch.linalg.inv(res.nominal[k].to(torch.float64))
             )
-            outline(ax, x_true, "k", 1.0, 1.8, k)
-            c = chosen[row]
-            if k == "tool" and c is not None:
-                t = 100 * c.target_ee.to(torch.float64)
-                d = c.direction_ee.to(torch.float64)
-                ax.annotate(
-                    "",
-                    xy=(float(t[0]), float(t[2])),
-                    xytext=(float(t[0] - 2.5 * d[0]), float(t[2] - 2.5 * d[2])),
-                    arrowprops={"arrowstyle": "->", "color": "tab:red", "lw": 1.5},
-                )
-                ax.plot(float(t[0]), float(t[2]), "*", color="tab:red", ms=10)
-            miss = bool(torch.as_tensor(res.events[-1].miss))
-            ax.set_title(
-                f"touch {row + 1}{' (missed)' if miss else ''}: {k}  "
-                f"{err[k]['trans_cm']:.2f} cm / {err[k]['rot_deg']:.1f} deg; "
-                f"E_agg {float(err['e_agg']):.2f}",
-                fontsize=9,
-            )
+            true = _outline_cm(lines[k], x_true)
+            for segs in [o for o, _ in pairs] + [true]:
+                for x, z in segs:
+                    xs[k] += [min(x), max(x)]
+                    zs[k] += [min(z), max(z)]
+            row[k] = {"pairs": pairs, "true": true, "aimed": []}
+        panels.append(row)
+    for r, a in enumerate(aimed_at or []):
+        if a is not None:
+            panels[r]["tool"]["aimed"] = _outline_cm(lines["tool"], torch.as_tensor(a))
+            for x, z in panels[r]["tool"]["aimed"]:
+                xs["tool"] += [min(x), max(x)]
+                zs["tool"] += [min(z), max(z)]
+    pokes = []
+    for c in chosen:
+        if c is None:
+            pokes.append(None)
+            continue
+        t = 100 * c.target_ee.to(torch.float64).reshape(3)
+        d = c.direction_ee.to(torch.float64).reshape(3)
+        tail = t - POKE_ARROW_CM * d
+        pokes.append(((float(t[0]), float(t[2])), (float(tail[0]), float(tail[2]))))
+        xs["tool"] += [float(t[0]), float(tail[0])]
+        zs["tool"] += [float(t[2]), float(tail[2])]
+    pad = 0.6  # cm: the star's and the arrow head's size
+    lim = {
+        k: ((min(xs[k]) - pad, max(xs[k]) + pad), (min(zs[k]) - pad, max(zs[k]) + pad))
+        for k in objs
+    }
+    span = {k: (lim[k][0][1] - lim[k][0][0], lim[k][1][1] - lim[k][1][0]) for k in objs}
+    # each column as wide as its limits at the row's height (equal aspect in each panel)
+    ratios = [max(span[k][0] / span[k][1], 0.45) for k in objs]
+    row_in = 3.4
+    fig, axes = plt.subplots(
+        n,
+        2,
+        figsize=(max(8.0, row_in * sum(ratios) + 2.0), row_in * n + 0.8),
+        squeeze=False,
+        gridspec_kw={"width_ratios": ratios},
+        layout="compressed",  # equal-aspect panels without the gaps around them
+    )
+    for r, res in enumerate(results):
+        err = pose_errors(res, truth_T_ee_obj)
+        miss = bool(torch.as_tensor(res.events[-1].miss))
+        for col, k in enumerate(objs):
+            ax = axes[r, col]
+            for segs, w in panels[r][k]["pairs"]:
+                for x, z in segs:
+                    ax.plot(x, z, color=cmap(0.3 + 0.7 * w), alpha=0.3 + 0.6 * w, lw=1.0)
+            for x, z in panels[r][k]["true"]:
+                ax.plot(x, z, color="k", lw=1.8)
+            for x, z in panels[r][k]["aimed"]:
+                ax.plot(x, z, color="tab:red", lw=1.0, ls="--", alpha=0.8)
+            what = ""
+            if k == "tool":
+                for j in range(r):
+                    if pokes[j] is not None:
+                        (tx, tz), _ = pokes[j]
+                        ax.plot(tx, tz, "o", mfc="none", mec="0.45", ms=7, zorder=4)
+                if pokes[r] is not None:
+                    (tx, tz), (ux, uz) = pokes[r]
+                    ax.annotate(
+                        "",
+                        xy=(tx, tz),
+                        xytext=(ux, uz),
+                        arrowprops={"arrowstyle": "->", "color": "tab:red", "lw": 1.5},
+                        annotation_clip=False,
+                    )
+                    if math.hypot(tx - ux, tz - uz) < 0.3 * POKE_ARROW_CM:  # along y_E
+                        ax.plot(tx, tz, "o", mfc="none", mec="tab:red", ms=14, zorder=5)
+                    ax.plot(tx, tz, "*", color="tab:red", ms=11, zorder=6)
+                    what = f"{chosen[r].part} poke, "
+            ax.set_xlim(*lim[k][0])
+            ax.set_ylim(*lim[k][1])
             ax.set_aspect("equal")
+            title = f"{k} {err[k]['trans_cm']:.2f} cm / {err[k]['rot_deg']:.1f} deg"
+            if k == "tool":
+                title = (
+                    f"touch {r + 1}{' (missed)' if miss else ''}: {what}{title}; "
+                    f"E_agg {float(err['e_agg']):.2f}"
+                )
+            ax.set_title(title, fontsize=9)
             ax.set_xlabel("x_E (cm)")
             ax.set_ylabel("z_E (cm)")
             ax.grid(alpha=0.3)
-    fig.tight_layout()
+    fig.suptitle(
+        "Kept pose pairs after each touch (darker: higher weight), the truth in black;\nthe "
+        f"touch's poke in red: target (star), approach (arrow: its last {POKE_ARROW_CM:g} cm, "
+        "projected),\nthe tool pose it was aimed at (dashed); the earlier targets in grey",
+        fontsize=9,
+    )
     out = Path(path)
     fig.savefig(out, dpi=100)
     plt.close(fig)

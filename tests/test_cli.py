@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -316,18 +317,84 @@ def test_demo_prints_its_first_line_before_torch_is_imported(tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     lines = out.stdout.splitlines()
-    assert lines[0].startswith("SCOPE demo: 2 touches, tool=wrench, poker=poker, seed=0")
+    assert lines[0].startswith("SCOPE demo: up to 2 touches, tool=wrench, poker=poker, seed=0")
     assert lines[1:] == ["torch imported"]
 
 
 def test_demo_runs_touches_and_writes_figures(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--touches", "2"]) == 0
+    """Planned touches until the stop rule (a threshold every posterior meets: the demo stops
+    after touch 2, the first whose spread is a posterior's), the figures, and result.json's
+    records checked against themselves: each touch's errors recomputed from its recorded
+    estimate and the truth, and touch 2's target on the tool surface where touch 1's recorded
+    estimate places it (the belief it was planned from)."""
+    from scipy.spatial.transform import Rotation
+
+    from scope_torch.objects import load_object
+
+    argv = ["demo", "--out", str(tmp_path), "--touches", "3", "--stop-sd", "1000,1000"]
+    assert main(argv) == 0
     out = capsys.readouterr().out
-    assert "touch 1: the standard first poke" in out and "touch 2: candidate" in out
+    assert "touch 1: the standard first poke" in out and "touch 2: planned " in out
+    assert "touch 3" not in out and "stop: the tool's posterior sd is within 1000 mm" in out
     assert out.count("E_agg") >= 2
     for f in ("touches.png", "convergence.png"):
         assert (tmp_path / f).read_bytes()[:4] == b"\x89PNG"
-    assert (tmp_path / "result.json").exists()
+    doc = json.loads((tmp_path / "result.json").read_text())
+    assert set(doc) == {"experiment", "seed", "options", "truth", "touches", "stop", "figures"} | {
+        "result"
+    }
+    assert doc["seed"] == 0 and doc["stop"] == {"after": 2, "reason": "spread"}
+    o = doc["options"]
+    assert (o["touches"], o["planner"], o["stop_sd"], o["tool"]) == (
+        3,
+        "belief",
+        [1000, 1000],
+        "wrench",
+    )
+    recs = doc["touches"]
+    assert [r["k"] for r in recs] == [1, 2]
+    # only a posterior's spread stops: touch 1's is the filter's kept pairs
+    assert [(r["spread"]["source"], r["done"]) for r in recs] == [
+        ("kept pairs", False),
+        ("posterior", True),
+    ]
+    assert [(r["poke"]["source"], r["poke"]["candidate"] is None) for r in recs] == [
+        ("first", True),
+        ("planned", False),
+    ]
+    assert 0 <= recs[1]["poke"]["candidate"] < recs[1]["poke"]["candidates"] == 24
+    assert 0.0 <= recs[1]["poke"]["p_hit"] <= 1.0
+    truth = {k: np.array(v["T_ee_obj"]) for k, v in doc["truth"].items()}
+    for r in recs:
+        p = r["poke"]
+        assert p["part"] in {"tip", "shaft"}
+        assert abs(np.linalg.norm(p["direction_ee"]) - 1.0) < 1e-9
+        assert p["standoff"] > 0 and p["travel"] > 0
+        assert isinstance(r["miss"], bool) and (r["errors"]["contact_mm"] is None) == r["miss"]
+        assert r["errors"]["e_agg"] >= 0
+        for k in ("poker", "tool"):
+            assert all(v >= 0 for v in r["spread"][k].values())
+            # the recorded errors follow from the recorded estimate and truth (in-plane
+            # translation, geodesic rotation; float32 rounding of the poses: ~1e-6)
+            T = np.array(r["estimate"][k]["T_ee_obj"])
+            dp = T[:3, 3] - truth[k][:3, 3]
+            assert abs(100 * np.hypot(dp[0], dp[2]) - r["errors"][k]["trans_cm"]) < 1e-3
+            ang = np.degrees(Rotation.from_matrix(T[:3, :3].T @ truth[k][:3, :3]).magnitude())
+            assert abs(ang - r["errors"][k]["rot_deg"]) < 1e-3
+    # touch 2 was planned from touch 1's belief: its target lies on the tool's surface there
+    tool = load_object("wrench")
+    T1 = torch.tensor(recs[0]["estimate"]["tool"]["T_ee_obj"], dtype=torch.float64)
+    t_e = torch.tensor(recs[1]["poke"]["target_ee"], dtype=torch.float64)
+    x_o = torch.linalg.solve(T1, torch.cat((t_e, t_e.new_ones(1))))[:3]
+    d, _ = tool.sdf(x_o[None].to(tool.surface_points.dtype), compute_grad=False)
+    assert abs(float(d[0])) < tool.sdf_error_bound + 1e-4
+
+
+def test_demo_stop_sd_must_be_two_numbers(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["demo", "--stop-sd", "2"])
+    assert e.value.code == 2
+    assert "argument --stop-sd: must be MM,DEG" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------ CLI counts
