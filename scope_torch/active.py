@@ -168,10 +168,8 @@ def predict_touches(
     ``poker_points``, ``tool_points``: surface samples of each object tested along the strokes
     (evenly spread subsets; None: all). ``substeps``, ``n_bisect``: the stroke search (see
     stroke_contact). The stroke geometry runs in ``dtype`` (float32 by default: the SDF grids
-    are float32), the wrenches in the result's dtype. Defaults measured on a rig (seed 1000,
-    24 candidates x 10 pairs = 240 strokes): the same hit/miss as the full search (400 / all
-    points, 4 substeps, 14 bisections) in all 240, contact points within 1.8 mm (median), 23x
-    faster.
+    are float32), the wrenches in the result's dtype. How the defaults compare with the full
+    search, in outcome and time: docs/multitouch.md, "The next touch: expected information".
     """
     from .stroke import push_direction, stroke_contact
 

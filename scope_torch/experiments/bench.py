@@ -1088,8 +1088,7 @@ def format_bench(r: dict[str, Any]) -> str:
                 else []
             ),
             f"  speed-up, float32 trial:   {r['speedup_float32']:8.0f}x",
-            f"  best: {r['speedup_best']:.0f}x (goal >= 10000x: "
-            + ("met)" if r["speedup_best"] >= 10000 else "not met)"),
+            f"  best: {r['speedup_best']:.0f}x (against the reference trial above)",
             f"  cvxpy vs ours (cost) on the sampled problems: {a['within_1e-3']}/{a['n']} within "
             f"1e-3 relative, median |rel diff| {a['median_abs_rel_diff']:.1e}, max "
             f"{a['max_abs_rel_diff']:.1e}; ours lower on {a['ours_lower_by_more_than_1e-6']}, "

@@ -137,10 +137,10 @@ def format(res: dict[str, Any]) -> str:  # noqa: A001 - the experiments' common 
         cells = "".join(f"{r[c]['mean']:7.2f} +-{r[c]['std']:4.2f}" for c in COLUMNS)
         nll = res.get("nll_truth", {}).get(name, float("nan"))
         lines.append(f"{name:10s}{cells}{r['e_agg']:8.2f}{nll:8.2f}")
+    e_l, e_u = res["learned"]["e_agg"], res["uniform"]["e_agg"]
     lines.append(
-        f"E_agg ratio {res['learned']['e_agg'] / max(res['uniform']['e_agg'], 1e-12):.3f} "
-        "(goal <= 0.8); NLL: of the true poses of both objects (nats; uniform ignores the "
-        "validity truncation)"
+        f"E_agg learned {e_l:.2f} against uniform {e_u:.2f} (ratio {e_l / max(e_u, 1e-12):.3f}); "
+        "NLL: of the true poses of both objects (nats; uniform ignores the validity truncation)"
     )
     return "\n".join(lines)
 

@@ -144,9 +144,10 @@ def format(res: dict[str, Any]) -> str:  # noqa: A001 - the experiments' common 
         r = res[name]
         cells = "".join(f"{r[c]['mean']:7.2f} +-{r[c]['std']:4.2f}" for c in COLUMNS)
         lines.append(f"{name:10s}{cells}{r['e_agg']:8.2f}{r.get('elapsed_s', float('nan')):8.2f}")
+    e_r, e_b = res["refined"]["e_agg"], res["base"]["e_agg"]
     lines.append(
-        f"E_agg ratio {res['refined']['e_agg'] / max(res['base']['e_agg'], 1e-12):.3f} "
-        f"(goal <= 0.7); time ratio {res['time_ratio']:.2f} (goal <= 2)"
+        f"E_agg refined {e_r:.2f} against base {e_b:.2f} (ratio {e_r / max(e_b, 1e-12):.3f}); "
+        f"wall time against base: ratio {res['time_ratio']:.2f}"
     )
     if "refine_s_per_trial" in res:
         lines.append(

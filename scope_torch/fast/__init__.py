@@ -19,15 +19,16 @@ a friction-cone fit kernel for the many small problems of the loop (no autograd)
   version, git version, C++ ABI and install path, Python's version, ``sys.prefix`` and
   executable, the compiler and the flags; :func:`build_key`), so two virtual environments on
   one machine keep their own builds instead of rebuilding each other's. The first build
-  takes ~20-60 s and says so on stderr; a cached load ~0.1 s. ``build_info()`` reports the
-  directory, how long the load took and why it failed, if it did.
+  says so on stderr (its time and a cached load's: docs/results.md, "Measurements behind the
+  code's choices"). ``build_info()`` reports the directory, how long the load took and why it
+  failed, if it did.
 
 The kernels run on CPU tensors of float32 or float64 with a diagonal wrench weight; other
 inputs (CUDA, a full Sigma_m, gradients needed) go through the eager path. In float64 the
 kernels make the eager path's decisions (the same particles kept: tested on fixed seeds); in
 float32 a resampling pick that falls within float32 rounding of a cdf step can go the other
-way (measured: 3 of 3000 filter rows), as it can between two float32 eager runs whose sums are
-ordered differently.
+way (rarely: docs/results.md, "Measurements behind the code's choices"), as it can between two
+float32 eager runs whose sums are ordered differently.
 """
 
 from __future__ import annotations
@@ -236,8 +237,8 @@ def kernel_threads() -> int:
     else every core this process may use (``os.sched_getaffinity``, capped by
     ``$OMP_NUM_THREADS`` when set).
 
-    The rule, from measurements on 1 and 2 cores (docs/results.md): a kernel's rows (pose
-    hypotheses x objects) are independent, so it scales with cores (1.9x on 2 cores), while
+    The rule, from measurements on 1 and 2 cores (docs/results.md, "Speed"): a kernel's rows
+    (pose hypotheses x objects) are independent, so it scales with cores, while
     the eager ops around it are small and run fastest on one thread (``ScopeConfig.num_threads``
     keeps its default 1); each kernel call switches to this count and back."""
     if _threads[0] is not None:

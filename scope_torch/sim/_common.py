@@ -61,9 +61,9 @@ def load_rig_cached(path: str | os.PathLike | None = None):
 def single_thread():
     """Run torch single-threaded inside the block, then restore the thread count.
 
-    The sampler works on many tiny tensors (6x6 solves, 7-joint chains); on small CPU boxes
-    torch's intra-op thread pool makes these ~100x slower (a batched 6x6 torch.linalg.solve
-    measured 7 ms with 2 threads vs 0.015 ms with 1), so the sampler runs on one thread.
+    The sampler works on many tiny tensors (6x6 solves, 7-joint chains), which torch's intra-op
+    thread pool slows down on small CPU boxes, so the sampler runs on one thread (the
+    measurement: docs/results.md, "Measurements behind the code's choices").
     """
     n = torch.get_num_threads()
     if n == 1:
@@ -116,8 +116,9 @@ def resolve_object(obj: Any, role: str, check_width: bool = True):
 
 
 def _precheck_width(path: Path, role: str) -> None:
-    """Refuse a bare mesh that is too thick for the gripper before its SDF grid is built (a
-    0.1 m cube takes ~15 s to voxelise at 1 mm). Uses load_object's default grasp: fingers
+    """Refuse a bare mesh that is too thick for the gripper before its SDF grid is built (which
+    takes long for a large mesh: docs/results.md, "Measurements behind the code's choices").
+    Uses load_object's default grasp: fingers
     across the thinnest principal axis. Meshes load_object would refuse are left to it."""
     if path.suffix.lower() == ".json":
         return
