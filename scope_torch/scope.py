@@ -620,9 +620,10 @@ class Scope:
         """Which touches are left out in every trial (warned, naming them); in a batch whose
         trials differ, a left-out touch weighs nothing in its trials (warned too)."""
         r = self._touch_roles(touches)
+        d = self._detection(touches)
         out = []
         nb = r["full"].dim() - 1
-        for i in range(len(touches)):
+        for i in range(len(touches)):  # over the touches of a check, not a hot path
             sel = (slice(None),) * nb + (i,)
             left = ~(r["full"][sel] | r["geo"][sel] | r["miss"][sel])
             if not bool(left.any()):
@@ -630,9 +631,10 @@ class Scope:
                 continue
             where = f" in trials {torch.nonzero(left).tolist()}" if left.dim() else ""
             whole = bool(left.all())
+            none = bool((left & ~d["poker"][sel] & ~d["tool"][sel]).all())
             warnings.warn(
                 f"events[{i + offset}]{where}: a hit whose force "
-                f"{'only one arm' if self.config.soft_touch == 'skip' else 'neither arm'} "
+                f"{'neither arm' if none else 'only one arm'} "
                 f"detects (within CPFConfig.min_force_sigma {self.cpf.config.min_force_sigma} "
                 "sigma of the noise) is left out (ScopeConfig.soft_touch="
                 f"{self.config.soft_touch!r})",

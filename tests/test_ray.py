@@ -30,12 +30,13 @@ KW = dict(trials=4, seed=3, obj="hex_key", config=CPFConfig(n_steps=3))
 
 
 def test_poke_events_of_a_chunk_are_the_whole_runs():
-    # the inputs of chunk [2, 4) are events 2, 3 of the whole batch, bit for bit (event i of a
-    # stream depends only on (seed, i))
+    # the inputs of chunk [2, 4) are events 2, 3 of the whole batch (event i of a stream
+    # depends only on (seed, i); only the batch size differs: 1e-12 relative)
     whole = sim.sample_poke_events(4, seed=3)
     part = sim.sample_poke_events(2, seed=3, first=2)
-    assert torch.equal(whole.measurement.wrench[2:], part.measurement.wrench)
-    assert torch.equal(whole.truth.contact_point[2:], part.truth.contact_point)
+    close = dict(rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(whole.measurement.wrench[2:], part.measurement.wrench, **close)
+    torch.testing.assert_close(whole.truth.contact_point[2:], part.truth.contact_point, **close)
     with pytest.raises(ValueError, match="first"):
         sim.sample_poke_events(1, seed=3, first=-1)
 
@@ -184,15 +185,23 @@ def test_train_prior_events_on_ray_are_the_serial_ones(local_ray, tmp_path):
     a = train_prior.run(out=tmp_path / "a" / "prior.pt", **kw)
     b = train_prior.run(out=tmp_path / "b" / "prior.pt", ray="local", chunk=2, **kw)
     assert b["chunking"]["failed"] == [] and b["chunking"]["train"]["chunks"] == [[0, 2], [2, 1]]
-    assert a["streams"] == b["streams"] == [[5, 3], [6, 2]] or a["streams"] == b["streams"]
+    assert a["streams"] == b["streams"]
     # event i of a stream does not depend on the others: the saved training and validation
-    # events are the serial run's, bit for bit (what the prior is trained on)
+    # events are the serial run's (the same draws and arithmetic per event; only the batch
+    # size differs, which may reorder a batched reduction: 1e-12 relative)
     for name in ("prior_train_seed5.npz", "prior_val_seed6.npz"):
         ea, eb = load_events(tmp_path / "a" / name), load_events(tmp_path / "b" / name)
         for arm in ("poker", "tool"):
             for f in ("T_world_ee", "wrench", "wrench_cov", "gripper_width"):
-                assert torch.equal(getattr(getattr(ea, arm), f), getattr(getattr(eb, arm), f))
-            assert torch.equal(ea.truth.T_ee_obj[arm], eb.truth.T_ee_obj[arm])
+                torch.testing.assert_close(
+                    getattr(getattr(ea, arm), f),
+                    getattr(getattr(eb, arm), f),
+                    rtol=1e-12,
+                    atol=1e-15,
+                )
+            torch.testing.assert_close(
+                ea.truth.T_ee_obj[arm], eb.truth.T_ee_obj[arm], rtol=1e-12, atol=1e-15
+            )
         assert ea.info["seed"] == eb.info["seed"]
     assert a["val_nll"] == pytest.approx(b["val_nll"], rel=1e-9)
 
