@@ -8,7 +8,8 @@ A refactor changes no result: run ``record`` before it, ``compare`` after each s
 Sections: robot (kinematics, Jacobians, wrench maps, dynamics, IK), observer (residual of a
 simulated contact trajectory), cpf_robot (the robot-link CPF), cpfgrasp (CPFGrasp beliefs),
 scope (SCOPE poses, particles, history), refine (SCOPE with the default refinement), prior
-(a tiny trained MDN prior: samples, log-probabilities, SCOPE with it). Integer tensors
+(a tiny trained MDN prior: samples, log-probabilities, SCOPE with it), touches (two touch
+rigs' events and SCOPE with memory over four touches: search and chains). Integer tensors
 (indices, the decisions) must be equal; floats within ``--atol`` (default 1e-9), relative to
 max(1, |value|). Only public API calls, at their one import path each.
 """
@@ -23,7 +24,7 @@ from typing import Any
 
 import torch
 
-SECTIONS = ("robot", "observer", "cpf_robot", "cpfgrasp", "scope", "refine", "prior")
+SECTIONS = ("robot", "observer", "cpf_robot", "cpfgrasp", "scope", "refine", "prior", "touches")
 
 
 def _flat(prefix: str, x: Any, out: dict[str, torch.Tensor]) -> None:
@@ -158,6 +159,38 @@ def _prior() -> dict[str, Any]:
     return {"sample": s, "log_prob": model.log_prob(s, ctx), "scope": _scope_out(res)}
 
 
+def _touches() -> dict[str, Any]:
+    """Several touches on two touch rigs (the rig's first poke, then fixed candidates, hits and
+    misses): the touch events, and SCOPE with memory over them (the filter, the pose search
+    and its posterior chains)."""
+    import scope_torch as st
+    from scope_torch.events import stack_events
+    from scope_torch.pose_search import PoseSearchConfig
+
+    rigs = [st.sim.TouchRig(tool="wrench", poker="poker", seed=s) for s in (5, 6)]
+    seq = [None, 3, 11, 17]
+    events = [stack_events([r.touch(i) for r in rigs]) for i in seq]
+    out: dict[str, Any] = {
+        f"event{k}": {
+            "miss": torch.as_tensor(e.miss),
+            **{
+                f"{arm}_{f}": getattr(getattr(e, arm), f)
+                for arm in ("poker", "tool")
+                for f in ("wrench", "T_world_ee", "q")
+            },
+            "path": e.poker.path,
+        }
+        for k, e in enumerate(events)
+    }
+    res = st.Scope(st.ScopeConfig(search=PoseSearchConfig(chain_steps=60))).run_sequence(
+        events, seed=3
+    )
+    out["scope"] = _scope_out(res)
+    out["posterior"] = res.posterior
+    out["search"] = res.search
+    return out
+
+
 RUN = {
     "robot": _robot,
     "observer": _observer,
@@ -166,6 +199,7 @@ RUN = {
     "scope": _scope,
     "refine": _refine,
     "prior": _prior,
+    "touches": _touches,
 }
 
 
