@@ -588,7 +588,7 @@ class ObjectModel:
         ``self.sdf(transform_points(T, points))[0].min(-1)`` without forming the ``(..., M)``
         values: one fused kernel call on the CPU where :mod:`scope_torch.fast` is available (no
         autograd), the eager formula otherwise. ``clusters`` (a
-        :class:`~scope_torch.losses.PointClusters` of ``points``) lets the kernel skip the
+        :class:`~scope_torch.point_index.PointClusters` of ``points``) lets the kernel skip the
         clusters whose Lipschitz lower bound (:attr:`sdf_lipschitz`) cannot beat the best value
         found: the same minimum, far fewer lookups."""
         if T.dim() < 2 or tuple(T.shape[-2:]) != (4, 4):

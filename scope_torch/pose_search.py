@@ -4,18 +4,18 @@ After a few touches SCOPE's pose particle filter (N_opp = 10 per object, +-2.5 d
 keeps pairs that its per-touch score cannot tell from the truth, or sits in a wrong rotation
 mode. The touches themselves say more than that score uses: at the true pose pair each touch
 that hit has one point where both surfaces meet, tangent, and one friction-cone force there
-explains both arms' wrenches (the joint contact model, :func:`~scope_torch.losses.joint_contact`),
-and each miss's stroke went through free space. This module searches the six in-hand
-coordinates ``(x, z, theta)`` of both objects for the pairs that best explain all touches at
-once:
+explains both arms' wrenches (the joint contact model,
+:func:`~scope_torch.contact_model.joint_contact`), and each miss's stroke went through free
+space. This module searches the six in-hand coordinates ``(x, z, theta)`` of both objects for
+the pairs that best explain all touches at once:
 
     S(H_p, H_t) = sum_{touches k that hit} L_J^(k)(H_p, H_t)
                   + eta_miss * free_space(misses; H_p, H_t)        [+ prior, validity]
 
 with ``L_J`` whitened by each arm's ``Sigma_m`` plus a model-error floor
-(:func:`~scope_torch.losses.model_error_cov`: the contact point of a pose pair is only as exact
-as the surface sampling and the SE(2) model, while the poking arm's F/T sensor fixes the force's
-line of action to a fraction of a millimetre).
+(:func:`~scope_torch.contact_model.model_error_cov`: the contact point of a pose pair is only as
+exact as the surface sampling and the SE(2) model, while the poking arm's F/T sensor fixes the
+force's line of action to a fraction of a millimetre).
 
 The search is a cross-entropy method over the product of two candidate sets: each iteration
 draws ``n`` hypotheses per object (the archive's best pairs, fresh prior draws, and Gaussian
@@ -64,12 +64,13 @@ class PoseSearchConfig:
         gap_sigma: L_J's gap scale (m).
         tangency_sigma: L_J's tangency scale (None: no tangency term).
         force_sigma, lever_sigma: the model-error floor added to Sigma_m
-            (:func:`~scope_torch.losses.model_error_cov`): relative force error and lever-arm
+            (:func:`~scope_torch.contact_model.model_error_cov`): relative force error and lever-arm
             error (m).
         robust: None, or the scale ``c`` of a Cauchy loss on each touch's ``L_J``:
             ``c log(1 + L_J / c)`` (equal to ``L_J`` for small values, logarithmic beyond
             ``c``), so that one touch the model cannot explain does not outweigh the others.
-        normals: the joint contact model's normal (:func:`~scope_torch.losses.joint_contact`):
+        normals: the joint contact model's normal
+            (:func:`~scope_torch.contact_model.joint_contact`):
             "tool" (default: the tool SDF's gradient) or "both" (the better of that and the
             poker's own normal, so that the poker's smooth tip or rod on the tool's edges and
             corners fits at the truth; its measured effect: docs/multitouch.md, "Edges").

@@ -64,7 +64,8 @@ from . import geometry as geo
 from .cone import cone_nnls_from_frame
 from .cpf import ContactBelief, measurement_weight, shared_cone_edges
 from .grasp import finger_centres, grasp_valid
-from .losses import PAIR_LOSSES, SmoothPairContext, point_clusters
+from .losses import PAIR_LOSSES, SmoothPairContext
+from .point_index import point_clusters
 from .resample import normalize_log_weights
 
 __all__ = [

@@ -26,21 +26,13 @@ from typing import Any
 import torch
 
 from . import geometry as geo
+from .contact_model import joint_contact
 from .cpf import ContactBelief, CPFConfig, CPFGrasp, NoContactError
 from .events import ContactEvent, check_covariance, stack_events
 from .geometry import se2_weighted_mean
 from .grasp import grasp_valid
-from .losses import (
-    LOSS_NAMES,
-    PAIR_LOSSES,
-    PairContext,
-    PointClusters,
-    cached_clusters,
-    joint_contact,
-    pair_score,
-    penetration_term,
-    point_clusters,
-)
+from .losses import LOSS_NAMES, PAIR_LOSSES, PairContext, pair_score, penetration_term
+from .point_index import PointClusters, cached_clusters, point_clusters
 from .pose_prior import UniformBoxPrior
 from .pose_search import PoseSearchConfig, sample_chains, search_pairs
 from .refine import RefineConfig, refine_kept
@@ -855,7 +847,7 @@ class Scope:
 
     def _penetration_clusters(self, obj: Any, dtype: torch.dtype) -> PointClusters:
         """The poker's N_PP point set, clustered: built once per (object, point-set settings,
-        dtype) and kept on the object model (:func:`~scope_torch.losses.cached_clusters`)."""
+        dtype) and kept on the object model (:func:`~scope_torch.point_index.cached_clusters`)."""
         c = self.config
         key = (
             "penetration_clusters",

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import torch
 
 from . import geometry as geo
-from .losses import PointClusters, cached_clusters
+from .point_index import PointClusters, cached_clusters
 
 __all__ = [
     "StrokeContact",

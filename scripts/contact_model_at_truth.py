@@ -13,7 +13,7 @@ import math
 
 import torch
 
-from scope_torch.losses import joint_contact
+from scope_torch.contact_model import joint_contact
 from scope_torch.pose_search import PoseSearchConfig
 from scope_torch.sim.touch_rig import build_touch_rigs
 

@@ -31,8 +31,8 @@ import torch
 
 import scope_torch as st
 from scope_torch.active import CandidateSet, select_touch
+from scope_torch.contact_model import joint_contact
 from scope_torch.events import stack_events
-from scope_torch.losses import joint_contact
 from scope_torch.metrics import pose_errors
 from scope_torch.pose_search import PoseSearchConfig
 

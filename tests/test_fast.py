@@ -29,7 +29,8 @@ from scope_torch import geometry as geo
 from scope_torch.cone import FrictionCone, cone_nnls_from_frame, contact_wrench_basis
 from scope_torch.cpf import CPFConfig, CPFDraws, CPFGrasp
 from scope_torch.cpf_tables import cost_table, lockstep_tables
-from scope_torch.losses import penetrated_area, point_clusters
+from scope_torch.losses import penetrated_area
+from scope_torch.point_index import point_clusters
 
 D = torch.float64
 F = torch.float32

@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
+from scope_torch import contact_model, losses
 from scope_torch import geometry as geo
-from scope_torch import losses
 
 D = torch.float64
 
@@ -163,25 +163,25 @@ def test_joint_contact_is_near_zero_at_the_truth_and_grows_away_from_it():
     ev = sim.sample_dual_arm_event(seed=0)
     tr = ev.truth
     Tp, Tt = tr.T_ee_obj["poker"][None], tr.T_ee_obj["tool"][None]
-    j = losses.joint_contact(ev, Tp, Tt, 0.4, 8, 1e-3)
+    j = contact_model.joint_contact(ev, Tp, Tt, 0.4, 8, 1e-3)
     assert abs(float(j["gap"])) <= ev.tool.object.sdf_error_bound
     assert float(j["qp_tool"]) < 6.0 and float(j["qp_poker"]) < 6.0
     # the surfaces are tangent at the truth (normals opposite within the samples' resolution),
     # and the tangency term adds exactly |n_t + n_p|^2 / sigma^2
     assert float(j["tangency"]) < 0.1
-    jt = losses.joint_contact(ev, Tp, Tt, 0.4, 8, 1e-3, 0.3)
+    jt = contact_model.joint_contact(ev, Tp, Tt, 0.4, 8, 1e-3, 0.3)
     torch.testing.assert_close(jt["L_J"], j["L_J"] + j["tangency"] / 0.09, rtol=1e-12, atol=0)
     steps = torch.tensor(
         [[0.01, 0, 0], [-0.01, 0, 0], [0, 0.01, 0], [0, -0.01, 0], [0, 0, 0.1], [0, 0, -0.1]],
         dtype=torch.float64,
     )
     moved = geo.se2_to_matrix(steps)
-    away_t = losses.joint_contact(ev, Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]  # (1, 6)
-    away_p = losses.joint_contact(ev, moved @ Tp, Tt, 0.4, 8, 1e-3)["L_J"]  # (6, 1)
+    away_t = contact_model.joint_contact(ev, Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]  # (1, 6)
+    away_p = contact_model.joint_contact(ev, moved @ Tp, Tt, 0.4, 8, 1e-3)["L_J"]  # (6, 1)
     assert away_t.shape == (1, 6) and away_p.shape == (6, 1)
     assert float(torch.cat((away_t.flatten(), away_p.flatten())).min()) > 50 * float(j["L_J"])
     with fast.use_fast(False):
-        eager = losses.joint_contact(ev, Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]
+        eager = contact_model.joint_contact(ev, Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]
     torch.testing.assert_close(eager, away_t, rtol=1e-9, atol=1e-9)
     # a full Sigma_m is used as a full weight, not cut to its diagonal: a diagonal matrix given
     # as full gives the same value (rounding only), a correlated one another value
@@ -194,11 +194,11 @@ def test_joint_contact_is_near_zero_at_the_truth_and_grows_away_from_it():
         return ContactEvent(ev.poker, tool, None, {}, False)
 
     cov = ev.tool.wrench_cov.clone()
-    same = losses.joint_contact(with_cov(cov + 0.0), Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]
+    same = contact_model.joint_contact(with_cov(cov + 0.0), Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]
     torch.testing.assert_close(same, away_t, rtol=1e-9, atol=1e-9)
     corr = cov.clone()
     corr[0, 1] = corr[1, 0] = 0.5 * float((cov[0, 0] * cov[1, 1]).sqrt())
-    other = losses.joint_contact(with_cov(corr), Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]
+    other = contact_model.joint_contact(with_cov(corr), Tp, moved @ Tt, 0.4, 8, 1e-3)["L_J"]
     assert float((other - away_t).abs().max()) > 1e-6
 
 
@@ -237,11 +237,11 @@ def test_joint_contact_with_both_normals_fits_the_truth_at_edges():
                 continue
             T = ev.truth.T_ee_obj
             args = (ev, T["poker"][None], T["tool"][None], 0.4, 8, 1e-3, 0.3, (0.05, 0.002))
-            tool = losses.joint_contact(*args, pairwise=True)
-            both = losses.joint_contact(*args, pairwise=True, normals="both")
+            tool = contact_model.joint_contact(*args, pairwise=True)
+            both = contact_model.joint_contact(*args, pairwise=True, normals="both")
             assert float(both["L_J"]) <= float(tool["L_J"]) + 1e-9
             assert float(both["L_J"]) < 10.0, (seed, i, float(both["L_J"]))
             n += 1
     assert n >= 2
     with pytest.raises(ValueError, match="normals must be 'tool' or 'both'"):
-        losses.joint_contact(*args, normals="poker")
+        contact_model.joint_contact(*args, normals="poker")

@@ -560,7 +560,7 @@ def test_min_sdf_fast_and_clustered_equal_eager(objs, dtype):
     another order; float32 within 1e-6 m) at the same point index."""
     from scope_torch import fast
     from scope_torch import geometry as geo
-    from scope_torch.losses import PointClusters
+    from scope_torch.point_index import PointClusters
 
     if not fast.available():
         pytest.skip("scope_torch.fast kernels unavailable (no compiler)")

@@ -10,8 +10,8 @@ import math
 import pytest
 import torch
 
+from scope_torch import contact_model, sim
 from scope_torch import geometry as geo
-from scope_torch import losses, sim
 from scope_torch.pose_search import PoseSearchConfig, sample_chains, search_pairs
 from scope_torch.scope import Scope, ScopeConfig
 
@@ -271,7 +271,7 @@ def test_model_error_cov_adds_the_floor_per_axis():
     gen = torch.Generator().manual_seed(3)
     w = torch.randn(5, 6, generator=gen, dtype=D)
     cov = torch.diag_embed(torch.rand(5, 6, generator=gen, dtype=D) + 0.1)
-    out = losses.model_error_cov(w, cov, 0.05, 0.002)
+    out = contact_model.model_error_cov(w, cov, 0.05, 0.002)
     f = w[:, :3].norm(dim=-1)
     want = torch.diagonal(cov, dim1=-2, dim2=-1) + torch.stack(
         [(0.05 * f) ** 2] * 3 + [(0.002 * f) ** 2] * 3, -1
@@ -283,14 +283,14 @@ def test_model_error_cov_adds_the_floor_per_axis():
     # a full covariance keeps its off-diagonal terms
     A = torch.randn(6, 6, generator=gen, dtype=D)
     full = A @ A.T + torch.eye(6, dtype=D)
-    o2 = losses.model_error_cov(w[0], full, 0.05, 0.002)
+    o2 = contact_model.model_error_cov(w[0], full, 0.05, 0.002)
     assert torch.equal(
         (o2 - full) - torch.diag(torch.diagonal(o2 - full)), torch.zeros(6, 6, dtype=D)
     )
     with pytest.raises(ValueError, match="lever_sigma"):
-        losses.model_error_cov(w, cov, 0.05, -0.001)
+        contact_model.model_error_cov(w, cov, 0.05, -0.001)
     with pytest.raises(ValueError, match="force_sigma"):
-        losses.model_error_cov(w, cov, float("nan"), 0.002)
+        contact_model.model_error_cov(w, cov, float("nan"), 0.002)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -358,13 +358,13 @@ def test_search_score_is_the_joint_contact_model_of_every_touch(touches, searche
             m = getattr(ev, arm)
             m2 = dataclasses.replace(
                 m,
-                wrench_cov=losses.model_error_cov(
+                wrench_cov=contact_model.model_error_cov(
                     m.wrench, m.wrench_cov, s.force_sigma, s.lever_sigma
                 ),
             )
             e2 = dataclasses.replace(e2, **{arm: m2})
         T = {k: geo.se2_to_matrix(r.poses[k].xzt) @ r.nominal[k] for k in ("poker", "tool")}
-        j = losses.joint_contact(
+        j = contact_model.joint_contact(
             e2,
             T["poker"],
             T["tool"],
@@ -436,15 +436,17 @@ def test_pairwise_scores_are_the_diagonal_of_the_tables(touches):
         "tool": geo.se2_to_matrix(xt) @ ev.tool.object.T_ee_obj_nominal.to(D),
     }
     with torch.no_grad():
-        full = losses.joint_contact(ev, T["poker"], T["tool"], 0.5, 8, 1e-3, 0.3, (0.05, 2e-3))
-        pair = losses.joint_contact(
+        full = contact_model.joint_contact(
+            ev, T["poker"], T["tool"], 0.5, 8, 1e-3, 0.3, (0.05, 2e-3)
+        )
+        pair = contact_model.joint_contact(
             ev, T["poker"], T["tool"], 0.5, 8, 1e-3, 0.3, (0.05, 2e-3), pairwise=True
         )
     for k in ("L_J", "gap", "tangency", "qp_tool", "qp_poker"):
         assert pair[k].shape == (n,)
         assert torch.allclose(pair[k], torch.diagonal(full[k]), rtol=1e-10, atol=1e-10), k
     with pytest.raises(ValueError, match="one shape"):
-        losses.joint_contact(ev, T["poker"][:3], T["tool"], 0.5, 8, 1e-3, pairwise=True)
+        contact_model.joint_contact(ev, T["poker"][:3], T["tool"], 0.5, 8, 1e-3, pairwise=True)
     # the misses' free space: a stroke through the tool region, poses near the truth
     p = ev.poker
     path = p.T_world_ee.expand(6, 4, 4).clone()
@@ -494,10 +496,12 @@ def test_posterior_chains_in_scope(touches, chained, searched):
         e2 = ev
         for arm in ("poker", "tool"):
             m = getattr(ev, arm)
-            cov = losses.model_error_cov(m.wrench, m.wrench_cov, s.force_sigma, s.lever_sigma)
+            cov = contact_model.model_error_cov(
+                m.wrench, m.wrench_cov, s.force_sigma, s.lever_sigma
+            )
             e2 = dataclasses.replace(e2, **{arm: dataclasses.replace(m, wrench_cov=cov)})
         T = {k: geo.se2_to_matrix(r.poses[k].xzt) @ r.nominal[k] for k in ("poker", "tool")}
-        j = losses.joint_contact(
+        j = contact_model.joint_contact(
             e2, T["poker"], T["tool"], cfg.mu, cfg.n_f, s.gap_sigma, s.tangency_sigma
         )["L_J"]
         total = total + torch.diagonal(j)

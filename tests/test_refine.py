@@ -9,7 +9,8 @@ import torch
 
 from scope_torch import geometry as geo
 from scope_torch import sim
-from scope_torch.losses import PAIR_LOSSES, PairLoss, point_clusters, register_pair_loss
+from scope_torch.losses import PAIR_LOSSES, PairLoss, register_pair_loss
+from scope_torch.point_index import point_clusters
 from scope_torch.refine import (
     DEFAULT_TERMS,
     REFINE_TERMS,

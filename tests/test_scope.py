@@ -7,8 +7,8 @@ import warnings
 import pytest
 import torch
 
+from scope_torch import contact_model, losses, metrics, point_index, sim
 from scope_torch import geometry as geo
-from scope_torch import losses, metrics, sim
 from scope_torch.cpf import NoContactError
 from scope_torch.events import ArmMeasurement, ContactEvent, GroundTruth
 from scope_torch.pose_search import PoseSearchConfig
@@ -213,7 +213,7 @@ def test_penetration_counter_equals_querying_every_point(event):
     R = geo.rot_y(th)
     shift = target - (R @ tip) + 0.01 * torch.randn(n, 3, generator=g, dtype=D)
     T = geo.make_transform(R, shift).reshape(6, 10, 4, 4)
-    got = losses.point_clusters(pts).count_inside(T, tool)
+    got = point_index.point_clusters(pts).count_inside(T, tool)
     d, _ = tool.sdf(geo.transform_points(T, pts), compute_grad=False)
     ref = losses.penetration_count(d)
     assert torch.equal(got, ref)
@@ -387,7 +387,7 @@ def test_score_over_touches_is_the_sum_of_per_touch_scores(touches):
             strict=True,
         )
     )
-    pen = losses.point_clusters(*sc._penetration_set(ev.poker.object, D))
+    pen = point_index.point_clusters(*sc._penetration_set(ev.poker.object, D))
     L = sc._pair_losses(ev, T["poker"], T["tool"], bel["poker"], bel["tool"], pen)
     from scope_torch.scope import _touch_belief
 
@@ -435,7 +435,7 @@ def test_a_miss_penalises_the_poses_it_would_have_hit(touches):
         "poker": (geo.se2_to_matrix(far) @ nominal["poker"]).expand(2, 3, 4, 4),
         "tool": (geo.se2_to_matrix(xzt_t) @ nominal["tool"]).expand(2, 3, 4, 4),
     }
-    pen = losses.point_clusters(*sc._penetration_set(ev.poker.object, D))
+    pen = point_index.point_clusters(*sc._penetration_set(ev.poker.object, D))
     free = sc._free_space(ev, T, torch.as_tensor(ev.miss), pen)  # (3, 3)
     assert free.shape == (3, 3)
     # at the true tool pose the stroke goes through the tool: a large penetrated area
@@ -469,7 +469,7 @@ def test_the_approach_of_a_hit_is_free_space(touches):
     zero = torch.zeros(3, 3, dtype=D)
     nominal = {k: getattr(ev, k).object.T_ee_obj_nominal.to(D) for k in ("poker", "tool")}
     T = {k: (geo.se2_to_matrix(zero) @ nominal[k]).expand(2, 3, 4, 4) for k in nominal}
-    pen = losses.point_clusters(*sc._penetration_set(ev.poker.object, D))
+    pen = point_index.point_clusters(*sc._penetration_set(ev.poker.object, D))
     before = torch.arange(P) < P - 1
     approach = torch.stack((torch.zeros(P, dtype=torch.bool), before))  # (K, P)
     free = sc._free_space(ev, T, approach, pen)
@@ -609,11 +609,11 @@ def _soft(e, arm="tool"):
 
 def _summed_joint_contact(cfg, result, events):
     """``sum_k L_J^(k)`` of the pairs (poker i, tool i) of ``result.poses`` over ``events``,
-    from losses.joint_contact on each touch alone (no stacking)."""
+    from contact_model.joint_contact on each touch alone (no stacking)."""
     s = cfg.search
     T = {k: result.poses[k].T_ee_obj for k in ("poker", "tool")}
     return sum(
-        losses.joint_contact(
+        contact_model.joint_contact(
             e,
             T["poker"],
             T["tool"],

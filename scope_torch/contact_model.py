@@ -1,0 +1,176 @@
+"""The joint contact model of the several-touch search: one point contact, from the geometry of
+a pose pair, explaining both arms' wrenches (:func:`joint_contact`), with the model-error floor
+that whitens each arm's residual (:func:`model_error_cov`)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+
+from . import fast
+from . import geometry as geo
+from .point_index import surface_clusters
+
+__all__ = ["joint_contact", "model_error_cov"]
+
+
+def _cone_costs(R: torch.Tensor, p: torch.Tensor, cone: Any, w: torch.Tensor, W: torch.Tensor):
+    """The friction-cone fit's cost ``(...)``: ``W`` the diagonal ``(..., 6)`` of Sigma_m^-1
+    (the fused kernel on the CPU, else eager) or the full ``(..., 6, 6)`` (eager)."""
+    full = W.dim() == w.dim() + 1
+    if not full and fast.enabled() and R.device.type == "cpu" and not torch.is_grad_enabled():
+        return fast.cone_fit(R, p, cone, w, W, check=False)[1]
+    from .cone import cone_nnls_from_frame
+
+    kind = "full" if full else "diagonal"
+    return cone_nnls_from_frame(R, p, cone, w, W, weight_kind=kind, check=False).cost
+
+
+def model_error_cov(
+    wrench: torch.Tensor, cov: torch.Tensor, force_sigma: float, lever_sigma: float
+) -> torch.Tensor:
+    """``Sigma_m`` plus a model-error floor that scales with the measured force ``|f|``:
+    ``(force_sigma |f|)^2`` on each force axis (a relative force error; 0.05 is ~3 deg of
+    direction) and ``(lever_sigma |f|)^2`` on each torque axis (a lever-arm error in metres,
+    i.e. a contact point that is ``lever_sigma`` off). ``wrench (..., 6)``, ``cov (..., 6, 6)``;
+    returns ``(..., 6, 6)``, diagonal where ``cov`` is."""
+    for name, v in (("force_sigma", force_sigma), ("lever_sigma", lever_sigma)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"model_error_cov needs a finite {name} >= 0, got {v!r}")
+    f = wrench[..., :3].norm(dim=-1, keepdim=True)  # (..., 1)
+    add = torch.cat(
+        (
+            force_sigma * f,
+            force_sigma * f,
+            force_sigma * f,
+            lever_sigma * f,
+            lever_sigma * f,
+            lever_sigma * f,
+        ),
+        -1,
+    ).square()
+    return cov + torch.diag_embed(add.to(cov))
+
+
+def joint_contact(
+    event: Any,
+    T_poker: torch.Tensor,
+    T_tool: torch.Tensor,
+    mu: float,
+    n_f: int,
+    gap_sigma: float,
+    tangency_sigma: float | None = None,
+    model_sigma: tuple[float, float] | None = None,
+    pairwise: bool = False,
+    normals: str = "tool",
+) -> dict[str, torch.Tensor]:
+    """One contact, from the geometry of a pose pair, explaining both arms' wrenches.
+
+    For every pair ``(i, j)`` of ``T_poker (*B, Np, 4, 4)`` and ``T_tool (*B, Nt, 4, 4)``: the
+    poker's surface point deepest in (or nearest to) the tool, ``gap`` its tool SDF (m), and its
+    projection ``c`` onto the tool's surface, with the tool's normal there. A single point
+    contact at ``c`` must explain the tool arm's wrench (a force in the friction cone about
+    the tool's outward normal) and the poker arm's (one about the poker's, the reverse
+    normal): ``qp_tool`` and ``qp_poker`` are those fits' whitened residuals (the CPFGrasp QP
+    at one fixed point each). ``L_J = qp_tool + qp_poker + (gap / gap_sigma)^2``, plus, with
+    ``tangency_sigma``, ``|n_tool + n_poker|^2 / tangency_sigma^2``: touching surfaces are
+    tangent, their outward normals opposite (``n_poker`` is the normal of the poker's surface
+    sample, so it carries the sampling's resolution).
+
+    ``model_sigma = (force_sigma, lever_sigma)`` adds the model's own error to each arm's
+    Sigma_m before whitening (:func:`model_error_cov`): the contact point of a pose pair is
+    only as exact as the surface sampling and the SE(2) model (the rig's calibration error is
+    outside it), a millimetre or so, while the poking arm's F/T sensor fixes the force's line
+    of action to a fraction of that; without the floor one such touch outweighs all others.
+
+    ``pairwise=True`` scores only the pairs ``(T_poker[..., i], T_tool[..., i])`` (both
+    ``(*B, N, 4, 4)``), the same values as the diagonal of the full table at a ``1/N`` of the
+    work (the pose search's chains).
+
+    ``normals``: which contact normal the friction cones are about. "tool" (default): the
+    tool SDF's gradient at the contact. "both": also the poker's own normal at its contact
+    sample (reversed), and each pair takes the better of the two explanations (the tangency
+    term belongs to the first only). Where the poker's smooth tip or rod rests on an edge or
+    corner of the tool, the physical normal is the poker's, and the tool's gradient there is
+    tens of degrees off it (docs/multitouch.md, "Edges"); on a face both agree.
+
+    Returns ``{"L_J", "gap", "tangency", "qp_tool", "qp_poker"}``, each ``(*B, Np, Nt)``
+    (``(*B, N)`` with ``pairwise``).
+    """
+    from .cone import FrictionCone
+    from .cpf import measurement_weight
+
+    dt = T_poker.dtype
+    poker, tool = event.poker.object, event.tool.object
+    lead = (*event.batch_shape, 1, 4, 4)
+    T_wp = event.poker.T_world_ee.reshape(lead) @ T_poker  # (*B, Np, 4, 4)
+    T_wt = event.tool.T_world_ee.reshape(lead) @ T_tool
+    if pairwise:
+        if T_poker.shape != T_tool.shape:
+            raise ValueError(
+                "joint_contact(pairwise=True) needs T_poker and T_tool of one shape, got "
+                f"{tuple(T_poker.shape)} and {tuple(T_tool.shape)}"
+            )
+        T_rel = geo.invert(T_wt) @ T_wp  # poker -> tool, (*B, N, 4, 4)
+        Tt = T_tool
+        T_et = geo.invert(event.poker.T_world_ee).reshape(lead) @ T_wt  # tool -> poker E
+    else:
+        T_rel = geo.invert(T_wt)[..., None, :, :, :] @ T_wp[..., :, None, :, :]  # poker -> tool
+        Tt = T_tool[..., None, :, :, :]
+        T_et = (
+            geo.invert(event.poker.T_world_ee).reshape(lead)[..., None, :, :]
+            @ T_wt[..., None, :, :, :]
+        )  # tool frame -> poker E frame, (*B, 1, Nt, 4, 4)
+    pair = (1,) if pairwise else (1, 1)
+    pts = torch.as_tensor(poker.surface_points).to(dt)
+    with torch.no_grad():
+        gap, i = tool.min_sdf(T_rel, pts, surface_clusters(poker, dt))
+    q = (T_rel[..., :3, :3] @ pts[i][..., None])[..., 0] + T_rel[..., :3, 3]  # tool frame
+    d, g = tool.sdf(q)
+    n = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    c = q - d[..., None] * n  # on the tool's surface
+    # tangency: the poker's outward normal at its point, in the tool frame, against -n
+    n_po = torch.as_tensor(poker.surface_normals).to(dt)[i]
+    n_p = (T_rel[..., :3, :3] @ n_po[..., None])[..., 0]
+    tangency = (n + n_p).square().sum(-1)  # 0 when the normals are opposite; 4 when aligned
+    # the tool arm: contact frame (z = the tool's outward normal) and point in its E frame
+    R_t = Tt[..., :3, :3] @ geo.rotation_from_z(n)
+    r_t = (Tt[..., :3, :3] @ c[..., None])[..., 0] + Tt[..., :3, 3]
+    # the poker arm: the same world point, the reverse normal, in the poker's E frame
+    R_p = T_et[..., :3, :3] @ geo.rotation_from_z(-n)
+    r_p = (T_et[..., :3, :3] @ c[..., None])[..., 0] + T_et[..., :3, 3]
+    if normals not in ("tool", "both"):
+        raise ValueError(f"joint_contact: normals must be 'tool' or 'both', got {normals!r}")
+    both = normals == "both"
+    if both:  # the second explanation: the normal is the poker's (reversed), same point
+        n2 = -n_p / n_p.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        R_t = torch.stack((R_t, Tt[..., :3, :3] @ geo.rotation_from_z(n2)))
+        R_p = torch.stack((R_p, T_et[..., :3, :3] @ geo.rotation_from_z(-n2)))
+        r_t, r_p = torch.stack((r_t, r_t)), torch.stack((r_p, r_p))
+    cone = FrictionCone(mu, n_f, dtype=dt, device=T_poker.device)
+    b = len(event.batch_shape)
+    out = {"gap": gap, "tangency": tangency}
+    for k, R, r in (("qp_tool", R_t, r_t), ("qp_poker", R_p, r_p)):
+        m = getattr(event, "tool" if k == "qp_tool" else "poker")
+        w = m.wrench.reshape(*m.wrench.shape[:b], *pair, 6)
+        cov = m.wrench_cov
+        if model_sigma is not None:
+            cov = model_error_cov(m.wrench, cov, *model_sigma)
+        W = measurement_weight(cov)  # (..., 6) diagonal or (..., 6, 6) full
+        tail = W.shape[b:]
+        W = W.reshape(*W.shape[:b], *pair, *tail).expand(*R.shape[:-2], *tail)
+        out[k] = _cone_costs(R, r, cone, w.expand(*R.shape[:-2], 6), W)
+    g2 = (gap / gap_sigma).square()
+    L = out["qp_tool"] + out["qp_poker"] + g2
+    if not both:
+        out["L_J"] = L if tangency_sigma is None else L + tangency / tangency_sigma**2
+        return out
+    L_tool = L[0] if tangency_sigma is None else L[0] + tangency / tangency_sigma**2
+    use_poker = L[1] < L_tool
+    out["normal_from_poker"] = use_poker
+    out["L_J"] = torch.where(use_poker, L[1], L_tool)
+    for k in ("qp_tool", "qp_poker"):
+        out[k] = torch.where(use_poker, out[k][1], out[k][0])
+    return out
