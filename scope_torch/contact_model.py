@@ -13,7 +13,7 @@ from . import fast
 from . import geometry as geo
 from .point_index import surface_clusters
 
-__all__ = ["joint_contact", "model_error_cov"]
+__all__ = ["JointContact", "joint_contact", "model_error_cov"]
 
 
 def _cone_costs(R: torch.Tensor, p: torch.Tensor, cone: Any, w: torch.Tensor, W: torch.Tensor):
@@ -99,78 +99,124 @@ def joint_contact(
     Returns ``{"L_J", "gap", "tangency", "qp_tool", "qp_poker"}``, each ``(*B, Np, Nt)``
     (``(*B, N)`` with ``pairwise``).
     """
-    from .cone import FrictionCone
-    from .cpf import measurement_weight
+    model = JointContact(
+        event, mu, n_f, gap_sigma, tangency_sigma, model_sigma, normals, dtype=T_poker.dtype
+    )
+    return model(T_poker, T_tool, pairwise=pairwise)
 
-    dt = T_poker.dtype
-    poker, tool = event.poker.object, event.tool.object
-    lead = (*event.batch_shape, 1, 4, 4)
-    T_wp = event.poker.T_world_ee.reshape(lead) @ T_poker  # (*B, Np, 4, 4)
-    T_wt = event.tool.T_world_ee.reshape(lead) @ T_tool
-    if pairwise:
-        if T_poker.shape != T_tool.shape:
-            raise ValueError(
-                "joint_contact(pairwise=True) needs T_poker and T_tool of one shape, got "
-                f"{tuple(T_poker.shape)} and {tuple(T_tool.shape)}"
-            )
-        T_rel = geo.invert(T_wt) @ T_wp  # poker -> tool, (*B, N, 4, 4)
-        Tt = T_tool
-        T_et = geo.invert(event.poker.T_world_ee).reshape(lead) @ T_wt  # tool -> poker E
-    else:
-        T_rel = geo.invert(T_wt)[..., None, :, :, :] @ T_wp[..., :, None, :, :]  # poker -> tool
-        Tt = T_tool[..., None, :, :, :]
-        T_et = (
-            geo.invert(event.poker.T_world_ee).reshape(lead)[..., None, :, :]
-            @ T_wt[..., None, :, :, :]
-        )  # tool frame -> poker E frame, (*B, 1, Nt, 4, 4)
-    pair = (1,) if pairwise else (1, 1)
-    pts = torch.as_tensor(poker.surface_points).to(dt)
-    with torch.no_grad():
-        gap, i = tool.min_sdf(T_rel, pts, surface_clusters(poker, dt))
-    q = (T_rel[..., :3, :3] @ pts[i][..., None])[..., 0] + T_rel[..., :3, 3]  # tool frame
-    d, g = tool.sdf(q)
-    n = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    c = q - d[..., None] * n  # on the tool's surface
-    # tangency: the poker's outward normal at its point, in the tool frame, against -n
-    n_po = torch.as_tensor(poker.surface_normals).to(dt)[i]
-    n_p = (T_rel[..., :3, :3] @ n_po[..., None])[..., 0]
-    tangency = (n + n_p).square().sum(-1)  # 0 when the normals are opposite; 4 when aligned
-    # the tool arm: contact frame (z = the tool's outward normal) and point in its E frame
-    R_t = Tt[..., :3, :3] @ geo.rotation_from_z(n)
-    r_t = (Tt[..., :3, :3] @ c[..., None])[..., 0] + Tt[..., :3, 3]
-    # the poker arm: the same world point, the reverse normal, in the poker's E frame
-    R_p = T_et[..., :3, :3] @ geo.rotation_from_z(-n)
-    r_p = (T_et[..., :3, :3] @ c[..., None])[..., 0] + T_et[..., :3, 3]
-    if normals not in ("tool", "both"):
-        raise ValueError(f"joint_contact: normals must be 'tool' or 'both', got {normals!r}")
-    both = normals == "both"
-    if both:  # the second explanation: the normal is the poker's (reversed), same point
-        n2 = -n_p / n_p.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        R_t = torch.stack((R_t, Tt[..., :3, :3] @ geo.rotation_from_z(n2)))
-        R_p = torch.stack((R_p, T_et[..., :3, :3] @ geo.rotation_from_z(-n2)))
-        r_t, r_p = torch.stack((r_t, r_t)), torch.stack((r_p, r_p))
-    cone = FrictionCone(mu, n_f, dtype=dt, device=T_poker.device)
-    b = len(event.batch_shape)
-    out = {"gap": gap, "tangency": tangency}
-    for k, R, r in (("qp_tool", R_t, r_t), ("qp_poker", R_p, r_p)):
-        m = getattr(event, "tool" if k == "qp_tool" else "poker")
-        w = m.wrench.reshape(*m.wrench.shape[:b], *pair, 6)
-        cov = m.wrench_cov
-        if model_sigma is not None:
-            cov = model_error_cov(m.wrench, cov, *model_sigma)
-        W = measurement_weight(cov)  # (..., 6) diagonal or (..., 6, 6) full
-        tail = W.shape[b:]
-        W = W.reshape(*W.shape[:b], *pair, *tail).expand(*R.shape[:-2], *tail)
-        out[k] = _cone_costs(R, r, cone, w.expand(*R.shape[:-2], 6), W)
-    g2 = (gap / gap_sigma).square()
-    L = out["qp_tool"] + out["qp_poker"] + g2
-    if not both:
-        out["L_J"] = L if tangency_sigma is None else L + tangency / tangency_sigma**2
+
+class JointContact:
+    """:func:`joint_contact` of one event with what does not depend on the pose hypotheses
+    prepared once (the hands' frames, the poker's surface samples and their clusters, the
+    friction cone, each arm's whitening weights): a search that scores many hypotheses on the
+    same touches builds one and calls it. ``model(T_poker, T_tool, pairwise=False)`` returns
+    what :func:`joint_contact` returns, the same operations on the same values."""
+
+    def __init__(
+        self,
+        event: Any,
+        mu: float,
+        n_f: int,
+        gap_sigma: float,
+        tangency_sigma: float | None = None,
+        model_sigma: tuple[float, float] | None = None,
+        normals: str = "tool",
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        from .cone import FrictionCone
+        from .cpf import measurement_weight
+
+        if normals not in ("tool", "both"):
+            raise ValueError(f"joint_contact: normals must be 'tool' or 'both', got {normals!r}")
+        dt = event.poker.wrench.dtype if dtype is None else dtype
+        self.event, self.dtype = event, dt
+        self.gap_sigma, self.tangency_sigma, self.both = (
+            gap_sigma,
+            tangency_sigma,
+            normals == "both",
+        )
+        poker, self.tool = event.poker.object, event.tool.object
+        self.b = len(event.batch_shape)
+        self.lead = (*event.batch_shape, 1, 4, 4)
+        self.T_wp0 = event.poker.T_world_ee.reshape(self.lead)
+        self.T_wt0 = event.tool.T_world_ee.reshape(self.lead)
+        self.T_pe_inv = geo.invert(event.poker.T_world_ee).reshape(self.lead)
+        self.pts = torch.as_tensor(poker.surface_points).to(dt)
+        self.clusters = surface_clusters(poker, dt)
+        self.n_po = torch.as_tensor(poker.surface_normals).to(dt)
+        self.cone = FrictionCone(mu, n_f, dtype=dt, device=event.poker.wrench.device)
+        self.arms = {}
+        for k, arm in (("qp_tool", "tool"), ("qp_poker", "poker")):
+            m = getattr(event, arm)
+            cov = m.wrench_cov
+            if model_sigma is not None:
+                cov = model_error_cov(m.wrench, cov, *model_sigma)
+            self.arms[k] = (m.wrench, measurement_weight(cov))  # W: (..., 6) or (..., 6, 6)
+
+    def __call__(
+        self, T_poker: torch.Tensor, T_tool: torch.Tensor, pairwise: bool = False
+    ) -> dict[str, torch.Tensor]:
+        for name, T in (("T_poker", T_poker), ("T_tool", T_tool)):
+            if T.dtype != self.dtype:
+                raise ValueError(
+                    f"JointContact: {name} must be {self.dtype} (the model's dtype), got {T.dtype}"
+                )
+        b = self.b
+        T_wp = self.T_wp0 @ T_poker  # (*B, Np, 4, 4)
+        T_wt = self.T_wt0 @ T_tool
+        if pairwise:
+            if T_poker.shape != T_tool.shape:
+                raise ValueError(
+                    "joint_contact(pairwise=True) needs T_poker and T_tool of one shape, got "
+                    f"{tuple(T_poker.shape)} and {tuple(T_tool.shape)}"
+                )
+            T_rel = geo.invert(T_wt) @ T_wp  # poker -> tool, (*B, N, 4, 4)
+            Tt = T_tool
+            T_et = self.T_pe_inv @ T_wt  # tool -> poker E
+        else:
+            T_rel = geo.invert(T_wt)[..., None, :, :, :] @ T_wp[..., :, None, :, :]  # poker -> tool
+            Tt = T_tool[..., None, :, :, :]
+            T_et = self.T_pe_inv[..., None, :, :] @ T_wt[..., None, :, :, :]  # (*B, 1, Nt, 4, 4)
+        pair = (1,) if pairwise else (1, 1)
+        pts, tool = self.pts, self.tool
+        with torch.no_grad():
+            gap, i = tool.min_sdf(T_rel, pts, self.clusters)
+        q = (T_rel[..., :3, :3] @ pts[i][..., None])[..., 0] + T_rel[..., :3, 3]  # tool frame
+        d, g = tool.sdf(q)
+        n = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        c = q - d[..., None] * n  # on the tool's surface
+        # tangency: the poker's outward normal at its point, in the tool frame, against -n
+        n_p = (T_rel[..., :3, :3] @ self.n_po[i][..., None])[..., 0]
+        tangency = (n + n_p).square().sum(-1)  # 0 when the normals are opposite; 4 when aligned
+        # the tool arm: contact frame (z = the tool's outward normal) and point in its E frame
+        R_t = Tt[..., :3, :3] @ geo.rotation_from_z(n)
+        r_t = (Tt[..., :3, :3] @ c[..., None])[..., 0] + Tt[..., :3, 3]
+        # the poker arm: the same world point, the reverse normal, in the poker's E frame
+        R_p = T_et[..., :3, :3] @ geo.rotation_from_z(-n)
+        r_p = (T_et[..., :3, :3] @ c[..., None])[..., 0] + T_et[..., :3, 3]
+        both = self.both
+        if both:  # the second explanation: the normal is the poker's (reversed), same point
+            n2 = -n_p / n_p.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            R_t = torch.stack((R_t, Tt[..., :3, :3] @ geo.rotation_from_z(n2)))
+            R_p = torch.stack((R_p, T_et[..., :3, :3] @ geo.rotation_from_z(-n2)))
+            r_t, r_p = torch.stack((r_t, r_t)), torch.stack((r_p, r_p))
+        out = {"gap": gap, "tangency": tangency}
+        for k, R, r in (("qp_tool", R_t, r_t), ("qp_poker", R_p, r_p)):
+            wrench, W = self.arms[k]
+            w = wrench.reshape(*wrench.shape[:b], *pair, 6)
+            tail = W.shape[b:]
+            W = W.reshape(*W.shape[:b], *pair, *tail).expand(*R.shape[:-2], *tail)
+            out[k] = _cone_costs(R, r, self.cone, w.expand(*R.shape[:-2], 6), W)
+        g2 = (gap / self.gap_sigma).square()
+        L = out["qp_tool"] + out["qp_poker"] + g2
+        ts = self.tangency_sigma
+        if not both:
+            out["L_J"] = L if ts is None else L + tangency / ts**2
+            return out
+        L_tool = L[0] if ts is None else L[0] + tangency / ts**2
+        use_poker = L[1] < L_tool
+        out["normal_from_poker"] = use_poker
+        out["L_J"] = torch.where(use_poker, L[1], L_tool)
+        for k in ("qp_tool", "qp_poker"):
+            out[k] = torch.where(use_poker, out[k][1], out[k][0])
         return out
-    L_tool = L[0] if tangency_sigma is None else L[0] + tangency / tangency_sigma**2
-    use_poker = L[1] < L_tool
-    out["normal_from_poker"] = use_poker
-    out["L_J"] = torch.where(use_poker, L[1], L_tool)
-    for k in ("qp_tool", "qp_poker"):
-        out[k] = torch.where(use_poker, out[k][1], out[k][0])
-    return out

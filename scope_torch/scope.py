@@ -26,7 +26,7 @@ from typing import Any
 import torch
 
 from . import geometry as geo
-from .contact_model import joint_contact
+from .contact_model import JointContact
 from .cpf import ContactBelief, CPFConfig, CPFGrasp, NoContactError
 from .events import ContactEvent, check_covariance, stack_events
 from .geometry import se2_weighted_mean
@@ -1172,6 +1172,17 @@ class Scope:
         if any_miss and pen_set is None:
             pen_set = self._penetration_clusters(event0.poker.object, nominal["poker"].dtype)
 
+        jc = JointContact(
+            ev,
+            c.mu,
+            c.n_f,
+            s.gap_sigma,
+            s.tangency_sigma,
+            (s.force_sigma, s.lever_sigma),
+            s.normals,
+            dtype=nominal["poker"].dtype,
+        )
+
         def score(xp: torch.Tensor, xt: torch.Tensor, pairwise: bool = False) -> torch.Tensor:
             N = xp.shape[-2]
             T = {
@@ -1179,18 +1190,7 @@ class Scope:
                 "tool": geo.se2_to_matrix(xt) @ nominal["tool"],
             }
             Tk = {k: T[k].unsqueeze(nb).expand(*B, K, N, 4, 4) for k in OBJECTS}
-            j = joint_contact(
-                ev,
-                Tk["poker"],
-                Tk["tool"],
-                c.mu,
-                c.n_f,
-                s.gap_sigma,
-                s.tangency_sigma,
-                (s.force_sigma, s.lever_sigma),
-                pairwise=pairwise,
-                normals=s.normals,
-            )["L_J"]
+            j = jc(Tk["poker"], Tk["tool"], pairwise=pairwise)["L_J"]
             if s.robust is not None:
                 j = s.robust * torch.log1p(j / s.robust)
             zero = torch.zeros((), dtype=j.dtype, device=j.device)
@@ -1246,14 +1246,26 @@ class Scope:
         ``(*B, N_opp, N_opp)``. ``ev`` has batch ``(*B, K)``, ``T[k]`` ``(*B, K, n, 4, 4)``;
         ``pairwise``: only the pairs ``(T["poker"][..., i], T["tool"][..., i])``, ``(*B, n)``."""
         path = ev.poker.path  # (*B, K, P, 4, 4) world hand poses along each stroke
-        T_wp = path[..., :, None, :, :] @ T["poker"][..., None, :, :, :]  # (*B, K, P, n, 4, 4)
-        T_wt = ev.tool.T_world_ee[..., None, :, :] @ T["tool"]  # (*B, K, n, 4, 4)
+        T_wt = ev.tool.T_world_ee[..., None, :, :]
+        T_p, T_t = T["poker"], T["tool"]
+        nb = path.dim() - 4  # the batch dims before the touch axis
+        if miss.dim() == path.dim() - 3:  # per touch: every pose of its stroke
+            miss = miss[..., None].expand(path.shape[:-2])
+        # only the touches that some trial of the batch masks in: the others add nothing
+        used = miss.reshape(-1, *miss.shape[nb:]).any(-1).any(0)  # (K,)
+        if not bool(used.any()):
+            shape = (*T_p.shape[:nb], T_p.shape[-3], *(() if pairwise else (T_t.shape[-3],)))
+            return torch.zeros(shape, dtype=T_p.dtype, device=T_p.device)
+        if not bool(used.all()):
+            k = used.nonzero()[:, 0]
+            path, T_wt, miss = (x.index_select(nb, k) for x in (path, T_wt, miss))
+            T_p, T_t = T_p.index_select(nb, k), T_t.index_select(nb, k)
+        T_wp = path[..., :, None, :, :] @ T_p[..., None, :, :, :]  # (*B, K, P, n, 4, 4)
+        T_wt = T_wt @ T_t  # (*B, K, n, 4, 4)
         if pairwise:  # (*B, K, P, n, 4, 4)
             T_rel = geo.invert(T_wt)[..., None, :, :, :] @ T_wp
         else:  # poker frames in the tool's frame for every stroke pose and pair: (*B,K,P,np,nt,4,4)
             T_rel = geo.invert(T_wt)[..., None, None, :, :, :] @ T_wp[..., :, :, None, :, :]
-        if miss.dim() == path.dim() - 3:  # per touch: every pose of its stroke
-            miss = miss[..., None].expand(path.shape[:-2])
         mask = (miss[..., None] if pairwise else miss[..., None, None]).expand(T_rel.shape[:-2])
         area, _ = penetration_term(T_rel, pen_set, None, ev.tool.object, 0.0, 0.0, mask)
         d = 2 if pairwise else 3
