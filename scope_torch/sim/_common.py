@@ -1,10 +1,10 @@
-"""Shared plumbing of the samplers: objects, seeds, the rig's arms, inverse kinematics."""
+"""Shared plumbing of the samplers: objects, seeds, the rig's arms, inverse kinematics, options."""
 
 from __future__ import annotations
 
 import contextlib
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from .. import geometry as geo
+from . import noise as nz
 
 __all__ = [
     "SimulationError",
@@ -21,6 +22,8 @@ __all__ = [
     "Arm",
     "rig_arms",
     "solve_ik",
+    "ik_starts",
+    "make_config",
     "load_rig_cached",
     "single_thread",
     "uniform",
@@ -286,24 +289,34 @@ def solve_ik(
     return q, ok
 
 
-def run_plans(ctx: Any, plans: list, solve_round: Any, max_tries: int) -> list:
-    """Drive per-event sampling plans for at most ``max_tries`` rounds.
-
-    Each round, every unfinished plan proposes a batch of candidates (``plan.propose()``, None
-    when it has nothing to try) and ``solve_round(ctx, plans, proposals)`` checks them all at
-    once (IK is batched across events). Returns the plans that are still unfinished.
-    """
-    for _ in range(max_tries):
-        pending = [pl for pl in plans if pl.done is None]
-        if not pending:
-            break
-        props = [pl.propose() for pl in pending]
-        live = [(pl, pr) for pl, pr in zip(pending, props, strict=True) if pr is not None]
-        if live:
-            solve_round(ctx, [a for a, _ in live], [b for _, b in live])
-    return [pl for pl in plans if pl.done is None]
+def ik_starts(arm: Arm, S: int, m: int, gen: torch.Generator) -> torch.Tensor:
+    """``(m, S, 7)`` IK starts for :func:`solve_ik`: the arm's home, then ``S - 1`` joint
+    vectors uniform within its limits, drawn from ``gen``."""
+    lo, hi = arm.robot.lower.double(), arm.robot.upper.double()
+    home = arm.q_home.to(torch.float64).expand(m, 1, -1)
+    if S == 1:
+        return home.clone()
+    rnd = lo + torch.rand(m, S - 1, len(lo), generator=gen, dtype=torch.float64) * (hi - lo)
+    return torch.cat((home, rnd), 1)
 
 
-def rejection_summary(stats: dict) -> dict:
-    """The rejection counters and IK outcomes of a plan's statistics, for error messages."""
-    return {k: v for k, v in stats.items() if k.startswith(("rejected", "ik_"))}
+_WINDOW_FIELDS = {f.name for f in fields(nz.WindowConfig)}
+
+
+def make_config(cls, config, options: dict[str, Any]):
+    """``config`` (or the defaults) with ``options`` applied; WindowConfig fields go to window."""
+    cfg = config if config is not None else cls()
+    if not isinstance(cfg, cls):
+        raise TypeError(f"config must be a {cls.__name__}, got {type(cfg).__name__}")
+    known = {f.name for f in fields(cls)}
+    win_opts = {k: options.pop(k) for k in list(options) if k in _WINDOW_FIELDS}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise TypeError(
+            f"unknown option(s) {unknown} for {cls.__name__}; known: "
+            f"{sorted(known | _WINDOW_FIELDS)}"
+        )
+    cfg = replace(cfg, **options)
+    if win_opts:
+        cfg = replace(cfg, window=replace(cfg.window, **win_opts))
+    return cfg

@@ -25,8 +25,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections import Counter
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import torch
@@ -35,17 +34,16 @@ from .. import geometry as geo
 from ..events import ContactEvent, GroundTruth, stack_events
 from . import noise as nz
 from ._common import (
-    Arm,
     SimulationError,
     event_generator,
+    make_config,
     random_rotation_small,
-    rejection_summary,
     rot_z,
-    run_plans,
     single_thread,
     solve_ik,
     uniform,
 )
+from .approach import ContactPlan, check_batch, first_clear, run_plans, summarize_stats
 from .collision import collision_report
 from .measure import RigContext, jsonable, measure_touch
 from .placement import (
@@ -174,38 +172,13 @@ class DualArmConfig:
             raise ValueError("min_force_sigma and max_remeasure must be >= 0")
 
 
-_WINDOW_FIELDS = {f.name for f in fields(nz.WindowConfig)}
-
-
-def make_config(cls, config, options: dict[str, Any]):
-    """``config`` (or the defaults) with ``options`` applied; WindowConfig fields go to window."""
-    cfg = config if config is not None else cls()
-    if not isinstance(cfg, cls):
-        raise TypeError(f"config must be a {cls.__name__}, got {type(cfg).__name__}")
-    known = {f.name for f in fields(cls)}
-    win_opts = {k: options.pop(k) for k in list(options) if k in _WINDOW_FIELDS}
-    unknown = sorted(set(options) - known)
-    if unknown:
-        raise TypeError(
-            f"unknown option(s) {unknown} for {cls.__name__}; known: "
-            f"{sorted(known | _WINDOW_FIELDS)}"
-        )
-    cfg = replace(cfg, **options)
-    if win_opts:
-        cfg = replace(cfg, window=replace(cfg.window, **win_opts))
-    return cfg
-
-
 # ---------------------------------------------------------------------------------------------
 # one event's plan
 # ---------------------------------------------------------------------------------------------
-class _Plan:
+class _Plan(ContactPlan):
     def __init__(self, ctx: RigContext, seed: int, index: int):
+        super().__init__(ctx, seed, index)
         cfg = ctx.cfg
-        self.ctx = ctx
-        self.index = index
-        self.gen = event_generator(seed, index)
-        self.stats: Counter = Counter()
         self.tool_pose = sample_in_hand_pose(
             ctx.tool,
             self.gen,
@@ -243,8 +216,6 @@ class _Plan:
                 "region at the sampled grasp"
             )
         self.strata = normal_strata(ctx.tool_nrm, self.allowed)
-        self.tries = 0
-        self.done = None
 
     def propose(self) -> dict[str, torch.Tensor] | None:
         """One try: a tool hand pose and a batch of contacts; the geometric survivors."""
@@ -270,19 +241,7 @@ class _Plan:
         T_w_po = place_poker(c_w, n_w, ctx.poker_pts[ip], ctx.poker_nrm[ip], psi)
         T_w_pe = T_w_po @ geo.invert(T_pe_po)
         force = friction_cone_force(g, n_w, cfg.mu, cfg.force_range)
-        # the checks run in draw order, a chunk at a time, until ik_per_try candidates pass
-        found: list[torch.Tensor] = []
-        n_found = 0
-        for start in range(0, K, 16):
-            sel = torch.arange(start, min(start + 16, K))
-            self.stats["contacts_drawn"] += len(sel)
-            good = self._check(sel, T_w_te, T_w_to, T_w_po, T_w_pe)
-            self.stats["contacts_geometric_ok"] += len(good)
-            found.append(good)
-            n_found += len(good)
-            if n_found >= cfg.ik_per_try:
-                break
-        idx = torch.cat(found)[: cfg.ik_per_try]
+        idx = self.first_passing(K, lambda sel: self._check(sel, T_w_te, T_w_to, T_w_po, T_w_pe))
         if len(idx) == 0:
             return None
         return {
@@ -330,18 +289,6 @@ class _Plan:
         self.stats["rejected_gripper"] += int(hit.sum())
         return sel[~hit]
 
-    def ik_starts(self, arm: Arm, m: int) -> torch.Tensor:
-        """``(m, S, 7)`` IK starts: home, then random joint vectors from this event's stream."""
-        S = self.ctx.cfg.ik_starts
-        lo, hi = arm.robot.lower.double(), arm.robot.upper.double()
-        home = arm.q_home.to(torch.float64).expand(m, 1, -1)
-        if S == 1:
-            return home.clone()
-        rnd = lo + torch.rand(m, S - 1, len(lo), generator=self.gen, dtype=torch.float64) * (
-            hi - lo
-        )
-        return torch.cat((home, rnd), 1)
-
 
 def _solve_round(ctx: RigContext, plans: list[_Plan], props: list[dict]) -> None:
     """Batched IK and arm collision checks for the proposals of one round."""
@@ -368,14 +315,10 @@ def _solve_round(ctx: RigContext, plans: list[_Plan], props: list[dict]) -> None
     for (i, _), ok in zip(rows, ok_p.tolist(), strict=True):
         plans[i].stats["ik_poker_attempts"] += 1
         plans[i].stats["ik_poker_failed"] += int(not ok)
+
     # whole-arm collisions for the IK survivors: each event's first survivor first, then its
     # next one where that collides, ...
-    queue: dict[int, list[int]] = {}
-    for r, ok in enumerate(ok_p.tolist()):
-        if ok:
-            queue.setdefault(rows[r][0], []).append(r)
-    while queue:
-        sel = [q[0] for q in queue.values()]
+    def report(sel: list[int]) -> dict[str, torch.Tensor]:
         ii = torch.tensor([rows[r][0] for r in sel])
         tool_pts, poker_pts = [], []
         for r in sel:
@@ -385,7 +328,7 @@ def _solve_round(ctx: RigContext, plans: list[_Plan], props: list[dict]) -> None
             tool_pts.append(geo.transform_points(T_w_te @ pl.tool_pose.T_ee_obj, ctx.tool_pts))
             T_w_pe = pr["T_w_pe"][j]
             poker_pts.append(geo.transform_points(T_w_pe @ pl.poker_pose.T_ee_obj, ctx.poker_pts))
-        rep = collision_report(
+        return collision_report(
             ctx.geometry["tool"],
             q_t[ii],
             ctx.geometry["poker"],
@@ -395,17 +338,12 @@ def _solve_round(ctx: RigContext, plans: list[_Plan], props: list[dict]) -> None
             ctx.table_top,
             cfg.arm_clearance,
         )
-        for k, r in enumerate(sel):
-            i, j = rows[r]
-            reasons = [name for name, b in rep.items() if bool(b[k])]
-            if reasons:
-                plans[i].stats[f"rejected_{reasons[0]}"] += 1
-                queue[i].pop(0)
-                if not queue[i]:
-                    del queue[i]
-            else:
-                plans[i].done = (props[i], j, q_t[i], q_p[r])
-                del queue[i]
+
+    def done(r: int) -> tuple:
+        i, j = rows[r]
+        return props[i], j, q_t[i], q_p[r]
+
+    first_clear(plans, rows, ok_p.tolist(), report, done)
 
 
 def _build_event(ctx: RigContext, pl: _Plan) -> ContactEvent:
@@ -467,14 +405,7 @@ def _build_event(ctx: RigContext, pl: _Plan) -> ContactEvent:
 def _run(
     n: int, tool, poker, seed: int, noise, config, options, first: int = 0
 ) -> list[ContactEvent]:
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"n must be a positive integer, got {n!r}")
-    if isinstance(first, bool) or not isinstance(first, int) or first < 0:
-        raise ValueError(f"first must be a non-negative integer, got {first!r}")
-    if noise is None:
-        noise = nz.SensorNoise()
-    if not isinstance(noise, nz.SensorNoise):
-        raise TypeError(f"noise must be a SensorNoise, got {type(noise).__name__}")
+    noise = check_batch(n, first, noise)
     cfg = make_config(DualArmConfig, config, dict(options))
     event_generator(seed, 0)  # validates the seed
     with single_thread():
@@ -484,18 +415,11 @@ def _run(
 def _run_events(n, tool, poker, seed, noise, cfg, first=0) -> list[ContactEvent]:
     ctx = RigContext(tool, poker, noise, cfg)
     plans = [_Plan(ctx, seed, first + i) for i in range(n)]
-    failed = run_plans(ctx, plans, _solve_round, cfg.max_tries)
-    if failed:
-        pl = failed[0]
-        st = pl.stats
-        reasons = rejection_summary(st)
-        raise SimulationError(
-            f"could not place a contact for event {pl.index} (seed {seed}) after "
-            f"max_tries={cfg.max_tries} tries of {cfg.contact_batch} contacts: "
-            f"{st['contacts_geometric_ok']} of {st['contacts_drawn']} candidates passed the "
-            f"geometric checks; rejections and IK outcomes: {reasons}. Relax the options "
-            "(approach_cone, max_tilt, max_penetration, hand_jitter) or raise max_tries."
-        )
+    hint = (
+        ". Relax the options (approach_cone, max_tilt, max_penetration, hand_jitter) or raise "
+        "max_tries."
+    )
+    run_plans(ctx, plans, _solve_round, "a contact", seed, hint)
     events = [_build_event(ctx, pl) for pl in plans]
     meta = {
         "tool": ctx.tool.name,
@@ -563,32 +487,6 @@ def sample_dual_arm_events(
     t0 = time.perf_counter()
     events = _run(n, tool, poker, seed, noise, config, options, first)
     return batch_events(events, time.perf_counter() - t0)
-
-
-def summarize_stats(infos: list[dict]) -> dict[str, Any]:
-    """Totals of the per-event sampler statistics."""
-    tot: Counter = Counter()
-    for inf in infos:
-        tot.update(inf.get("stats", {}))
-
-    def rate(a, b):
-        return float(a) / float(b) if b else None
-
-    out = {
-        "totals": dict(tot),
-        "contact_geometric_acceptance": rate(tot["contacts_geometric_ok"], tot["contacts_drawn"]),
-        "ik_success_tool": rate(
-            tot["ik_tool_attempts"] - tot["ik_tool_failed"], tot["ik_tool_attempts"]
-        ),
-        "ik_success_poker": rate(
-            tot["ik_poker_attempts"] - tot["ik_poker_failed"], tot["ik_poker_attempts"]
-        ),
-        "mean_tries": sum(inf.get("tries", 0) for inf in infos) / max(len(infos), 1),
-    }
-    for k in ("tool", "poker", "object"):
-        if tot[f"grasp_drawn_{k}"]:
-            out[f"grasp_acceptance_{k}"] = rate(tot[f"grasp_accepted_{k}"], tot[f"grasp_drawn_{k}"])
-    return out
 
 
 def batch_events(events: list[ContactEvent], seconds: float | None = None) -> ContactEvent:

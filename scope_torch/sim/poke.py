@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import Counter
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -36,16 +35,15 @@ from ._common import (
     SimulationError,
     event_generator,
     load_rig_cached,
-    rejection_summary,
+    make_config,
     resolve_object,
     rig_arms,
-    run_plans,
     single_thread,
     solve_ik,
     uniform,
 )
+from .approach import ContactPlan, check_batch, first_clear, run_plans, summarize_stats
 from .collision import ArmGeometry, single_arm_report
-from .dual_arm import make_config, summarize_stats
 from .gripper import _KINDS, keepout_from_robot, points_in_primitives
 from .measure import franka_measurement, jsonable
 from .placement import (
@@ -194,14 +192,7 @@ class _PokeContext:
         self.poker_pts_w = geo.transform_points(self.T_w_po, self.poker_pts)
 
 
-class _PokePlan:
-    def __init__(self, ctx: _PokeContext, seed: int, index: int):
-        self.ctx, self.index = ctx, index
-        self.gen = event_generator(seed, index)
-        self.stats: Counter = Counter()
-        self.tries = 0
-        self.done = None
-
+class _PokePlan(ContactPlan):
     def propose(self):
         ctx, cfg, g = self.ctx, self.ctx.cfg, self.gen
         self.tries += 1
@@ -218,17 +209,7 @@ class _PokePlan:
         T_w_ee = T_w_obj @ geo.invert(ctx.T_ee_obj)
         n_w = (T_w_obj[:, :3, :3] @ n_o[..., None])[..., 0]
         force = friction_cone_force(g, n_w, cfg.mu, cfg.force_range)
-        found, n_found = [], 0
-        for start in range(0, K, 16):
-            sel = torch.arange(start, min(start + 16, K))
-            self.stats["contacts_drawn"] += len(sel)
-            good = self._check(sel, T_w_obj, T_w_ee)
-            self.stats["contacts_geometric_ok"] += len(good)
-            found.append(good)
-            n_found += len(good)
-            if n_found >= cfg.ik_per_try:
-                break
-        idx = torch.cat(found)[: cfg.ik_per_try]
+        idx = self.first_passing(K, lambda sel: self._check(sel, T_w_obj, T_w_ee))
         if len(idx) == 0:
             return None
         return {"T_w_ee": T_w_ee[idx], "it": it[idx], "force": force[idx]}
@@ -261,16 +242,6 @@ class _PokePlan:
         self.stats["rejected_gripper"] += int(hit.sum())
         return sel[~hit]
 
-    def ik_starts(self, m: int) -> torch.Tensor:
-        S = self.ctx.cfg.ik_starts
-        robot = self.ctx.arm.robot
-        lo, hi = robot.lower.double(), robot.upper.double()
-        home = self.ctx.arm.q_home.to(torch.float64).expand(m, 1, -1)
-        if S == 1:
-            return home.clone()
-        u = torch.rand(m, S - 1, len(lo), generator=self.gen, dtype=torch.float64)
-        return torch.cat((home, lo + u * (hi - lo)), 1)
-
 
 def _solve_round(ctx: _PokeContext, plans, props) -> None:
     rows, Ts, starts = [], [], []
@@ -278,24 +249,19 @@ def _solve_round(ctx: _PokeContext, plans, props) -> None:
         m = len(pr["T_w_ee"])
         rows += [(i, j) for j in range(m)]
         Ts.append(pr["T_w_ee"])
-        starts.append(pl.ik_starts(m))
+        starts.append(pl.ik_starts(ctx.arm, m))
     q, ok = solve_ik(ctx.arm, torch.cat(Ts), torch.cat(starts))
-    queue: dict[int, list[int]] = {}
-    for r, good in enumerate(ok.tolist()):
-        i = rows[r][0]
+    for (i, _), good in zip(rows, ok.tolist(), strict=True):
         plans[i].stats["ik_tool_attempts"] += 1
         plans[i].stats["ik_tool_failed"] += int(not good)
-        if good:
-            queue.setdefault(i, []).append(r)
     obstacles = (ctx.station_T, ctx.station_kind, ctx.station_size)
-    while queue:
-        sel = [v[0] for v in queue.values()]
+
+    def report(sel: list[int]) -> dict[str, torch.Tensor]:
         pts = []
         for r in sel:
-            i, j = rows[r]
             T_w_ee = ctx.arm.T_world_base @ ctx.arm.robot.forward_kinematics(q[r])
             pts.append(geo.transform_points(T_w_ee @ ctx.T_ee_obj, ctx.obj_pts))
-        rep = single_arm_report(
+        return single_arm_report(
             ctx.geometry,
             q[torch.tensor(sel)],
             torch.stack(pts),
@@ -303,17 +269,12 @@ def _solve_round(ctx: _PokeContext, plans, props) -> None:
             obstacles,
             ctx.cfg.arm_clearance,
         )
-        for k, r in enumerate(sel):
-            i, j = rows[r]
-            reasons = [name for name, b in rep.items() if bool(b[k])]
-            if reasons:
-                plans[i].stats[f"rejected_{reasons[0]}"] += 1
-                queue[i].pop(0)
-                if not queue[i]:
-                    del queue[i]
-            else:
-                plans[i].done = (props[i], j, q[r])
-                del queue[i]
+
+    def done(r: int) -> tuple:
+        i, j = rows[r]
+        return props[i], j, q[r]
+
+    first_clear(plans, rows, ok.tolist(), report, done)
 
 
 def _build(ctx: _PokeContext, pl: _PokePlan) -> PokeEvent:
@@ -391,29 +352,13 @@ def _build(ctx: _PokeContext, pl: _PokePlan) -> PokeEvent:
 
 
 def _run(n, obj, seed, noise, config, options, first=0) -> list[PokeEvent]:
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"n must be a positive integer, got {n!r}")
-    if isinstance(first, bool) or not isinstance(first, int) or first < 0:
-        raise ValueError(f"first must be a non-negative integer, got {first!r}")
-    noise = nz.SensorNoise() if noise is None else noise
-    if not isinstance(noise, nz.SensorNoise):
-        raise TypeError(f"noise must be a SensorNoise, got {type(noise).__name__}")
+    noise = check_batch(n, first, noise)
     cfg = make_config(PokeConfig, config, dict(options))
     event_generator(seed, 0)
     with single_thread():
         ctx = _PokeContext(obj, noise, cfg)
         plans = [_PokePlan(ctx, seed, first + i) for i in range(n)]
-        failed = run_plans(ctx, plans, _solve_round, cfg.max_tries)
-        if failed:
-            pl = failed[0]
-            st = pl.stats
-            reasons = rejection_summary(st)
-            raise SimulationError(
-                f"could not place a poke on {ctx.obj.name!r} for event {pl.index} (seed {seed})"
-                f" after max_tries={cfg.max_tries} tries of {cfg.contact_batch} contacts: "
-                f"{st['contacts_geometric_ok']} of {st['contacts_drawn']} candidates passed the "
-                f"geometric checks; rejections and IK outcomes: {reasons}"
-            )
+        run_plans(ctx, plans, _solve_round, f"a poke on {ctx.obj.name!r}", seed)
         events = [_build(ctx, pl) for pl in plans]
     meta = {
         "seed": seed,

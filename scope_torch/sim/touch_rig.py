@@ -28,6 +28,7 @@ from . import noise as nz
 from ._common import (
     SimulationError,
     axis_angle,
+    ik_starts,
     random_rotation_small,
     rot_z,
     single_thread,
@@ -286,12 +287,7 @@ class TouchRig:
             roll = uniform(g, (), -cfg.hand_roll, cfg.hand_roll)
             R = ctx.R_tool_nominal @ rot_z(roll) @ random_rotation_small(g, (), cfg.hand_tilt)
             T = geo.make_transform(R, p)
-            lo, hi = arm.robot.lower.double(), arm.robot.upper.double()
-            rnd = lo + torch.rand(cfg.ik_starts - 1, 7, generator=g, dtype=torch.float64) * (
-                hi - lo
-            )
-            starts = torch.cat((arm.q_home.double()[None], rnd))[None]
-            q, ok = solve_ik(arm, T[None], starts)
+            q, ok = solve_ik(arm, T[None], ik_starts(arm, cfg.ik_starts, 1, g))
             if not bool(ok[0]):
                 self.stats["tool_hand_ik_failed"] += 1
                 continue
@@ -440,10 +436,7 @@ class TouchRig:
         sel = torch.nonzero(ok)[:, 0]
         if len(sel):
             arm = ctx.arms["poker"]
-            lo, hi = arm.robot.lower.double(), arm.robot.upper.double()
-            S = cfg.sim.ik_starts
-            rnd = lo + self._rand_q(len(sel), S - 1) * (hi - lo)
-            starts = torch.cat((arm.q_home.double().expand(len(sel), 1, 7), rnd), 1)
+            starts = ik_starts(arm, cfg.sim.ik_starts, len(sel), self._g_arm_ik)
             q0, ok0 = solve_ik(arm, paths[sel, j0], starts)
             # 0.1 um: the stop pose of a touch is solved again exactly
             qp, okp = solve_ik(
@@ -509,9 +502,6 @@ class TouchRig:
             ctx = self._ctx
             self._obj_groups = (point_groups(ctx.tool_pts), point_groups(ctx.poker_pts))
         return self._obj_groups
-
-    def _rand_q(self, m: int, k: int) -> torch.Tensor:
-        return torch.rand(m, k, 7, generator=self._g_arm_ik, dtype=torch.float64)
 
     def _draw_candidates(self, g, K: int) -> TouchCandidates:
         cfg = self.config
