@@ -5,7 +5,9 @@ sampler call.
   arm's Franka wrench estimate from noisy joint torques, the poking arm's ATI sensor), repeated
   harder while an arm's noise hides the touch (:func:`force_detected`, CPFGrasp's contact test);
 * :func:`franka_measurement`, :func:`ati_measurement`: one arm's series, Sigma_m calibration and
-  event wrench (:mod:`scope_torch.sim.noise`); :func:`wrench_map`, :func:`sensor_frame`;
+  event wrench (:mod:`scope_torch.sim.noise`) for one :class:`Reading` of a touch (window,
+  noise, random stream, covariance kind, sample index); :func:`wrench_map`,
+  :func:`sensor_frame`, :func:`ft_covariance`, :func:`series_common`;
 * :class:`RigContext`: the rig, arms, objects and their geometry shared by one sampler call;
 * :func:`jsonable`: tensors in nested dicts and lists to lists (for ``info``).
 
@@ -16,6 +18,7 @@ rig (:mod:`.touch_rig`).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -29,13 +32,16 @@ from .gripper import keepout_from_robot
 from .placement import tip_points
 
 __all__ = [
+    "Reading",
     "RigContext",
     "ati_measurement",
     "force_detected",
     "franka_measurement",
+    "ft_covariance",
     "jsonable",
     "measure_touch",
     "sensor_frame",
+    "series_common",
     "wrench_map",
 ]
 
@@ -143,36 +149,12 @@ def measure_touch(
         w_poker = geo.transform_wrench(geo.invert(T_w_pe) @ T_w_c, torch.cat((-f_w, zero)))
         tau_tool = arms["tool"].robot.joint_torques_from_ee_wrench(q_t, w_tool)
         tau_poker = arms["poker"].robot.joint_torques_from_ee_wrench(q_p, w_poker)
-        sample_index = None
-        if win.reduce == "sample":
-            a, b = win.contact
-            sample_index = int(torch.randint(a, b, (), generator=g))
+        rd = Reading.draw(win, noise, g, cfg.cov)
         m_tool = franka_measurement(
-            arms["tool"],
-            q_t,
-            T_w_te,
-            tau_tool,
-            win,
-            noise,
-            g,
-            cfg.cov,
-            sample_index,
-            ctx.tool,
-            ctx.width["tool"],
+            arms["tool"], q_t, T_w_te, tau_tool, rd, ctx.tool, ctx.width["tool"]
         )
         m_poker = ati_measurement(
-            arms["poker"],
-            q_p,
-            T_w_pe,
-            w_poker,
-            tau_poker,
-            win,
-            noise,
-            g,
-            cfg.cov,
-            sample_index,
-            ctx.poker,
-            ctx.width["poker"],
+            arms["poker"], q_p, T_w_pe, w_poker, tau_poker, rd, ctx.poker, ctx.width["poker"]
         )
         ok = force_detected(m_tool, cfg.min_force_sigma) and force_detected(
             m_poker, cfg.min_force_sigma
@@ -189,7 +171,32 @@ def measure_touch(
 # ---------------------------------------------------------------------------------------------
 # sensors
 # ---------------------------------------------------------------------------------------------
-def _series_common(win: nz.WindowConfig) -> dict[str, torch.Tensor]:
+@dataclass(frozen=True)
+class Reading:
+    """How one touch is read, the same for every sensor that reads it: the window ``win``, the
+    sensor model ``noise``, the touch's random stream ``gen``, the covariance ``cov`` ("diag":
+    the paper's per-axis fit in E; "full": the exact covariance of the white noise in E) and
+    the window sample a ``reduce="sample"`` window reads (``sample_index``, else None)."""
+
+    win: nz.WindowConfig
+    noise: nz.SensorNoise
+    gen: torch.Generator
+    cov: str
+    sample_index: int | None
+
+    @classmethod
+    def draw(cls, win: nz.WindowConfig, noise: nz.SensorNoise, gen, cov: str) -> Reading:
+        """The reading of a touch, its sample index drawn from ``gen`` where the window reduces
+        to one sample."""
+        sample_index = None
+        if win.reduce == "sample":
+            a, b = win.contact
+            sample_index = int(torch.randint(a, b, (), generator=gen))
+        return cls(win, noise, gen, cov, sample_index)
+
+
+def series_common(win: nz.WindowConfig) -> dict[str, torch.Tensor]:
+    """The series every arm's record shares: time axis ``t`` and the window's phases."""
     return {
         "t": torch.arange(win.length, dtype=torch.float64) / win.rate_hz,
         "steady": torch.tensor(win.steady),
@@ -197,17 +204,26 @@ def _series_common(win: nz.WindowConfig) -> dict[str, torch.Tensor]:
     }
 
 
-def _measurement(
-    w_series, bias, Sigma, tau_series, series, win, sample_index, T_w_ee, q, obj, width
-) -> ArmMeasurement:
+def ft_covariance(s_series, T_e_s, win: nz.WindowConfig, noise: nz.SensorNoise) -> torch.Tensor:
+    """``(6, 6)`` the exact covariance in E of an F/T sensor's white noise: the per-axis
+    variances fitted on the steady window of its raw series ``s_series`` (sensor frame S)
+    carried through the wrench adjoint of ``T_e_s``, plus the floor."""
+    _, var_s, _ = nz.calibrate(s_series, win, noise.floor_var)
+    A = geo.wrench_adjoint(T_e_s)
+    Sigma = A @ torch.diag(var_s) @ A.T + torch.diag(noise.floor_var)
+    return 0.5 * (Sigma + Sigma.T)
+
+
+def _measurement(w_series, bias, Sigma, tau_series, series, rd: Reading, T_w_ee, q, obj, width):
     """The :class:`ArmMeasurement` of one arm's simulated window: the wrench (``w_series``
     less ``bias``) and the external joint torques (``tau_series`` less their steady mean) as
     :func:`~scope_torch.sim.noise.reduce_window` reads them, ``series`` (the arm's own) after
     the time axis and the window's phases."""
+    win, sample_index = rd.win, rd.sample_index
     wrench = nz.reduce_window(w_series, bias, win, sample_index)
     tau_bias = tau_series[win.steady[0] : win.steady[1]].mean(0)
     tau_ext = nz.reduce_window(tau_series, tau_bias, win, sample_index)
-    series = {**_series_common(win), **series}
+    series = {**series_common(win), **series}
     if sample_index is not None:
         series["sample_index"] = torch.tensor(sample_index)
     return ArmMeasurement(
@@ -222,32 +238,19 @@ def _measurement(
     )
 
 
-def franka_measurement(
-    arm: Arm,
-    q,
-    T_w_ee,
-    tau_true,
-    win,
-    noise: nz.SensorNoise,
-    g,
-    cov: str,
-    sample_index,
-    obj,
-    width,
-) -> ArmMeasurement:
+def franka_measurement(arm: Arm, q, T_w_ee, tau_true, rd: Reading, obj, width) -> ArmMeasurement:
     """The holding arm: noisy external joint torques -> wrench estimate in E, calibrated."""
-    tau_series = nz.simulate_joint_torques(tau_true, win, noise, g)  # (T, 7)
+    win, noise = rd.win, rd.noise
+    tau_series = nz.simulate_joint_torques(tau_true, win, noise, rd.gen)  # (T, 7)
     w_series = tau_series @ wrench_map(arm, q).T  # (T, 6)
     bias, var, Sigma = nz.calibrate(w_series, win, noise.floor_var)
-    if cov == "full":
+    if rd.cov == "full":
         a, b = win.steady
         d = w_series[a:b] - bias
         Sigma = d.T @ d / (b - a - 1) + torch.diag(noise.floor_var)
         Sigma = 0.5 * (Sigma + Sigma.T)
     series = {"wrench": w_series, "tau": tau_series, "bias": bias}
-    return _measurement(
-        w_series, bias, Sigma, tau_series, series, win, sample_index, T_w_ee, q, obj, width
-    )
+    return _measurement(w_series, bias, Sigma, tau_series, series, rd, T_w_ee, q, obj, width)
 
 
 def wrench_map(arm: Arm, q: torch.Tensor) -> torch.Tensor:
@@ -267,32 +270,19 @@ def sensor_frame(arm: Arm, q) -> torch.Tensor:
 
 
 def ati_measurement(
-    arm: Arm,
-    q,
-    T_w_ee,
-    w_true_ee,
-    tau_true,
-    win,
-    noise: nz.SensorNoise,
-    g,
-    cov: str,
-    sample_index,
-    obj,
-    width,
+    arm: Arm, q, T_w_ee, w_true_ee, tau_true, rd: Reading, obj, width
 ) -> ArmMeasurement:
     """The poking arm: ATI wrench in its sensor frame, mapped to E, calibrated there."""
+    win, noise = rd.win, rd.noise
     T_e_s = sensor_frame(arm, q)
     w_s = geo.transform_wrench(geo.invert(T_e_s), w_true_ee)
-    s_series = nz.simulate_ft(w_s, win, noise, g)  # (T, 6) in the sensor frame
+    s_series = nz.simulate_ft(w_s, win, noise, rd.gen)  # (T, 6) in the sensor frame
     w_series = geo.transform_wrench(T_e_s, s_series)
     bias, var, Sigma = nz.calibrate(w_series, win, noise.floor_var)
-    if cov == "full":
-        _, var_s, _ = nz.calibrate(s_series, win, noise.floor_var)
-        A = geo.wrench_adjoint(T_e_s)
-        Sigma = A @ torch.diag(var_s) @ A.T + torch.diag(noise.floor_var)
-        Sigma = 0.5 * (Sigma + Sigma.T)
+    if rd.cov == "full":
+        Sigma = ft_covariance(s_series, T_e_s, win, noise)
     # the Franka's own joint torques of the poking arm (not used for its wrench)
-    tau_series = nz.simulate_joint_torques(tau_true, win, noise, g)
+    tau_series = nz.simulate_joint_torques(tau_true, win, noise, rd.gen)
     series = {
         "wrench": w_series,
         "wrench_sensor": s_series,
@@ -300,6 +290,4 @@ def ati_measurement(
         "bias": bias,
         "tau": tau_series,
     }
-    return _measurement(
-        w_series, bias, Sigma, tau_series, series, win, sample_index, T_w_ee, q, obj, width
-    )
+    return _measurement(w_series, bias, Sigma, tau_series, series, rd, T_w_ee, q, obj, width)

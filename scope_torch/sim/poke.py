@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import torch
@@ -45,7 +45,7 @@ from ._common import (
 from .approach import ContactPlan, check_batch, first_clear, run_plans, summarize_stats
 from .collision import ArmGeometry, single_arm_report
 from .gripper import _KINDS, keepout_from_robot, points_in_primitives
-from .measure import franka_measurement, jsonable
+from .measure import Reading, franka_measurement, ft_covariance, jsonable, series_common
 from .placement import (
     draw_stratified,
     friction_cone_force,
@@ -293,28 +293,21 @@ def _build(ctx: _PokeContext, pl: _PokePlan) -> PokeEvent:
     w_obj_e = geo.transform_wrench(geo.invert(T_w_ee) @ T_w_c, torch.cat((f_w, zero)))
     w_s = geo.transform_wrench(geo.invert(ctx.T_w_s) @ T_w_c, torch.cat((-f_w, zero)))
     T_e_s = geo.invert(T_w_ee) @ ctx.T_w_s
-    sample_index = None
-    if win.reduce == "sample":
-        a, b = win.contact
-        sample_index = int(torch.randint(a, b, (), generator=g))
+    rd = Reading.draw(win, noise, g, cfg.cov)
     s_series = nz.simulate_ft(w_s, win, noise, g)  # sensor frame, load on the poker
     w_series = -geo.transform_wrench(T_e_s, s_series)  # load on the object, in E
     bias, _, Sigma = nz.calibrate(w_series, win, noise.floor_var)
-    if cfg.cov == "full":
-        _, var_s, _ = nz.calibrate(s_series, win, noise.floor_var)
-        A = geo.wrench_adjoint(T_e_s)
-        Sigma = A @ torch.diag(var_s) @ A.T + torch.diag(noise.floor_var)
-        Sigma = 0.5 * (Sigma + Sigma.T)
+    if rd.cov == "full":
+        Sigma = ft_covariance(s_series, T_e_s, win, noise)
+    sample_index = rd.sample_index
     wrench = nz.reduce_window(w_series, bias, win, sample_index)
-    # the arm's own joint torques (Franka model), reported as tau_ext
+    # the arm's own joint torques (Franka model), reported as tau_ext (its wrench is not used)
     tau_true = arm.robot.joint_torques_from_ee_wrench(q, w_obj_e)
     franka = franka_measurement(
-        arm, q, T_w_ee, tau_true, win, noise, g, "diag", sample_index, ctx.obj, ctx.width
+        arm, q, T_w_ee, tau_true, replace(rd, cov="diag"), ctx.obj, ctx.width
     )
     series = {
-        "t": torch.arange(win.length, dtype=torch.float64) / win.rate_hz,
-        "steady": torch.tensor(win.steady),
-        "contact": torch.tensor(win.contact),
+        **series_common(win),
         "wrench": w_series,
         "wrench_sensor": s_series,
         "T_ee_sensor": T_e_s,
