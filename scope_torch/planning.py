@@ -78,6 +78,7 @@ import numpy as np
 import torch
 
 from . import geometry as geo
+from .poke_geometry import PokeMix, check_index, poker_frame, shaft_radius
 from .robot.surfaces import primitive_sdf, sample_primitive_surface
 from .stroke import axis_angle, line_contact
 
@@ -99,16 +100,6 @@ class PlanningError(RuntimeError):
 # ------------------------------------------------------------------------------------------
 # candidates
 # ------------------------------------------------------------------------------------------
-def _check_index(i: Any, n: int, name: str) -> int:
-    if isinstance(i, torch.Tensor) and i.numel() == 1 and not i.is_floating_point():
-        i = int(i)
-    if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
-        raise TypeError(f"{name} must be an integer candidate index in [0, {n - 1}], got {i!r}")
-    if not 0 <= int(i) < n:
-        raise IndexError(f"{name} = {int(i)} is out of range: candidates are 0 .. {n - 1}")
-    return int(i)
-
-
 @dataclass
 class TouchCandidates:
     """Commandable pokes (a batch of K, or one when indexed): the touch rig's fixed candidates
@@ -184,7 +175,7 @@ class TouchCandidates:
     def __getitem__(self, i: Any) -> TouchCandidates:
         if not self.batched:
             raise TypeError("a single TouchCandidates entry cannot be indexed")
-        i = _check_index(i, len(self), "i")
+        i = check_index(i, len(self), "i")
         kw = {k: getattr(self, k)[i] for k in self._BATCHED}
         kw.update({k: getattr(self, k)[i] for k in self._OPTIONAL if getattr(self, k) is not None})
         return replace(self, part=self.part[i], **kw)
@@ -194,8 +185,9 @@ class TouchCandidates:
 # options
 # ------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class PlanConfig:
-    """Options of :func:`plan_touches` (SI units, angles in radians; see the module doc)."""
+class PlanConfig(PokeMix):
+    """Options of :func:`plan_touches` (SI units, angles in radians; see the module doc); the
+    tip/shaft mix of the proposals: :class:`~scope_torch.poke_geometry.PokeMix`'s fields."""
 
     proposals: int = 256
     pool: float = 3.0
@@ -205,10 +197,6 @@ class PlanConfig:
     standoff_max: float = 0.05
     travel_max: float = 0.04
     travel_margin: float = 0.005
-    shaft_fraction: float = 1.0 / 3.0
-    tip_tilt: float = math.radians(30.0)
-    shaft_tilt: float = math.radians(20.0)
-    shaft_offset: tuple[float, float] = (0.006, 0.016)
     rim_share: float = 0.75
     rim_angle: float = math.radians(20.0)
     edge_angle: float = math.radians(30.0)
@@ -233,6 +221,7 @@ class PlanConfig:
     rig: str | None = None
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name in ("proposals", "path_poses", "ik_iters"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
@@ -282,12 +271,8 @@ class PlanConfig:
             raise ValueError("PlanConfig: need 0 < standoff_min <= standoff_max")
         if not self.travel_max > self.travel_margin:
             raise ValueError("PlanConfig: need travel_max > travel_margin")
-        for name in ("shaft_fraction", "rim_share"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"PlanConfig.{name} must be in [0, 1]")
-        lo, hi = (float(x) for x in self.shaft_offset)
-        if not 0 <= lo <= hi:
-            raise ValueError("PlanConfig.shaft_offset must satisfy 0 <= low <= high")
+        if not 0.0 <= self.rim_share <= 1.0:
+            raise ValueError(f"PlanConfig.rim_share must be in [0, 1], got {self.rim_share}")
 
 
 # ------------------------------------------------------------------------------------------
@@ -606,22 +591,6 @@ def edge_distance(obj: Any, edge_angle: float = math.radians(30.0)) -> torch.Ten
     return _cached(obj, ("edge_distance", round(float(edge_angle), 9)), build)
 
 
-def _poker_geometry(poker: Any) -> dict[str, torch.Tensor]:
-    """The poker's axis (its E z), apex and contact-region samples in its object frame."""
-
-    def build() -> dict[str, torch.Tensor]:
-        T = poker.T_ee_obj_nominal.to(torch.float64)
-        axis = T[2, :3]
-        pts = poker.surface_points.to(torch.float64)
-        reg = poker.contact_region.to(torch.bool)
-        h = pts @ axis
-        i = int(torch.nonzero(reg)[:, 0][h[reg].argmax()])
-        x = T[0, :3] - (T[0, :3] @ axis) * axis
-        return {"axis": axis, "apex": pts[i], "region": pts[reg], "u0": x / x.norm()}
-
-    return _cached(poker, ("plan_poker_geometry",), build)
-
-
 def _point_set(obj: Any, stride: int) -> tuple[torch.Tensor, _Groups]:
     """Every ``stride``-th surface sample of ``obj`` (float64, its frame) and their 2 cm
     groups for the culled checks. Cached on the model."""
@@ -631,15 +600,6 @@ def _point_set(obj: Any, stride: int) -> tuple[torch.Tensor, _Groups]:
         return p, _cell_groups(p)
 
     return _cached(obj, ("plan_point_set", int(stride)), build)
-
-
-def _shaft_radius(g: dict[str, torch.Tensor], offset: torch.Tensor) -> torch.Tensor:
-    rel = g["region"] - g["apex"]
-    along = -(rel @ g["axis"])
-    radial = (rel + along[:, None] * g["axis"]).norm(dim=-1)
-    near = (along[None] - offset.reshape(-1)[:, None]).abs() < 1e-3
-    r = torch.where(near, radial[None], torch.zeros_like(radial)[None]).amax(-1)
-    return r.reshape(offset.shape)
 
 
 # ------------------------------------------------------------------------------------------
@@ -845,7 +805,7 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     psi = 2 * math.pi * torch.rand(B, M, generator=gen, dtype=f64)
     lo, hi = cfg.shaft_offset
     off = torch.where(shaft, lo + (hi - lo) * torch.rand(B, M, generator=gen, dtype=f64), 0.0)
-    pg = _poker_geometry(poker)
+    pg = poker_frame(poker)
     a_po, u0 = pg["axis"], pg["u0"]
     Rd = geo.rotation_from_z(d_w)
     rod = torch.cos(spin)[..., None] * Rd[..., 0] + torch.sin(spin)[..., None] * Rd[..., 1]
@@ -858,7 +818,7 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     roll = torch.where(shaft, torch.zeros_like(psi), psi)
     R_roll = axis_angle(torch.stack((0 * roll, 0 * roll, roll), -1))
     R_po = R_frame @ R_roll @ F_po.transpose(-1, -2)  # world <- poker object
-    r_sh = torch.where(shaft, _shaft_radius(pg, off), torch.zeros_like(off))
+    r_sh = torch.where(shaft, shaft_radius(pg, off), torch.zeros_like(off))
     aim = pg["apex"] - off[..., None] * a_po + (r_sh[..., None] * u0)  # object frame
     axis_w = torch.where(shaft[..., None], rod, d_w)
     T_w_po = geo.make_transform(R_po, tgt_w - (R_po @ aim[..., None])[..., 0])

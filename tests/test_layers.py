@@ -34,6 +34,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "objects",
         "observer",
         "particle_filter",
+        "poke_geometry",
         "pose_prior",
         "pose_search",
         "progress",

@@ -210,6 +210,11 @@ def test_plan_touches_refuses_bad_input(setup):
         PlanConfig(pool=1.5, shortlist=2.0)
     with pytest.raises(ValueError, match="PlanConfig.pool must be a number >= 1"):
         PlanConfig(pool=0.5)
+    # the tip/shaft mix (PokeMix, shared with the touch rig) names the config it is part of
+    with pytest.raises(ValueError, match=r"PlanConfig.shaft_offset must satisfy 0 <= low"):
+        PlanConfig(shaft_offset=(0.02, 0.01))
+    with pytest.raises(ValueError, match=r"PlanConfig.tip_tilt must be an angle in \[0, pi/2\)"):
+        PlanConfig(tip_tilt=2.0)
 
 
 def test_posterior_spread_of_kept_pairs_and_the_stop_rule(setup):

@@ -16,6 +16,7 @@ from scope_torch.events import check_covariance
 from scope_torch.grasp import finger_penetration, grasp_valid
 from scope_torch.io.npz import load_events, load_poke_events, save_events, save_poke_events
 from scope_torch.sim._common import load_rig_cached, rig_arms
+from scope_torch.sim.approach import ContactPlan, first_clear
 from scope_torch.sim.measure import wrench_map
 
 N_EVENTS = 10
@@ -430,3 +431,42 @@ def test_a_touch_hidden_by_noise_is_repeated_harder_until_both_arms_detect_it():
             assert float((arm.wrench[i, :3].square() / var).sum().sqrt()) >= 3.0
     with pytest.raises(sim.SimulationError, match="within 3.0 sigma .* after 0 harder repeats"):
         sim.sample_dual_arm_events(1, seed=7, force_range=(0.2, 0.2), max_remeasure=0)
+
+
+def test_the_planning_loop_keeps_each_plans_first_passing_and_first_clear_candidates():
+    """The samplers' shared loop on hand-made outcomes: the geometric checks run in chunks
+    of 16 in draw order until ik_per_try pass; the arm checks give each plan its first IK
+    solution that no reason rejects, trying its next one only after a rejection."""
+
+    class Cfg:
+        ik_per_try, ik_starts = 4, 1
+
+    class Ctx:
+        cfg = Cfg()
+
+    plan = ContactPlan(Ctx(), seed=0, index=0)
+    # every third candidate passes: 0, 3, ..., 15 in the first chunk (6 >= 4), so the second
+    # chunk is never checked
+    idx = plan.first_passing(40, lambda sel: sel[sel % 3 == 0])
+    assert idx.tolist() == [0, 3, 6, 9]
+    assert plan.stats["contacts_drawn"] == 16 and plan.stats["contacts_geometric_ok"] == 6
+    # only 17 and 33 pass: all three chunks are checked, both kept
+    plan2 = ContactPlan(Ctx(), seed=0, index=1)
+    idx = plan2.first_passing(40, lambda sel: sel[(sel == 17) | (sel == 33)])
+    assert idx.tolist() == [17, 33] and plan2.stats["contacts_drawn"] == 40
+    # IK rows: plan 0 has solutions 0, 1, 2 (row 0 collides with the table, row 1 is clear);
+    # plan 1 has 3 (no IK), 4 (arm-arm); plan 2 has 5 (clear)
+    plans = [ContactPlan(Ctx(), 0, i) for i in range(3)]
+    rows = [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (2, 0)]
+    ok = [True, True, True, False, True, True]
+    bad = {"table": {0}, "arm_arm": {4}}
+    passes = []
+
+    def report(sel):
+        passes.append(list(sel))
+        return {k: torch.tensor([r in v for r in sel]) for k, v in bad.items()}
+
+    first_clear(plans, rows, ok, report, lambda r: ("row", r))
+    assert passes == [[0, 4, 5], [1]]  # one row per plan and pass; row 2 is never needed
+    assert [p.done for p in plans] == [("row", 1), None, ("row", 5)]
+    assert plans[0].stats["rejected_table"] == 1 and plans[1].stats["rejected_arm_arm"] == 1

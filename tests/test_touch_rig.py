@@ -263,6 +263,8 @@ def test_bad_input(rig):
         rig.touch(1.5)
     with pytest.raises(ValueError, match="n_candidates must be an integer >= 1"):
         sim.TouchRig(n_candidates=0)
+    with pytest.raises(ValueError, match=r"TouchRigConfig.shaft_fraction must be in \[0, 1\]"):
+        sim.TouchRig(shaft_fraction=1.5)
     with pytest.raises(ValueError, match="seed"):
         sim.TouchRig(seed=-1)
     with pytest.raises(TypeError, match="unknown option"):

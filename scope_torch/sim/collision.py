@@ -105,17 +105,20 @@ def _pad_groups(gid: torch.Tensor, G: int) -> torch.Tensor:
 
 
 def _group_spheres(
-    points: torch.Tensor, groups: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The groups ``(G, L)`` (indices padded with -1) of ``points (..., N, 3)``: their points
+    points: torch.Tensor, groups: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The groups ``(G, L)`` (indices padded with -1; None: :func:`point_groups` of the first
+    ``(N, 3)`` row) of ``points (..., N, 3)``: the real slots ``(G, L)``, their points
     ``(..., G, L, 3)`` (a padding slot repeats point 0), bounding-sphere centres ``(..., G, 3)``
     (the members' mean) and radii ``(..., G)`` (the largest member distance)."""
+    if groups is None:
+        groups = point_groups(points.reshape(-1, *points.shape[-2:])[0])
     valid = groups >= 0
     gp = points[..., groups.clamp_min(0), :]
     w = valid.to(points)[..., None]
     gc = (gp * w).sum(-2) / w.sum(-2).clamp_min(1)
     gr = torch.where(valid, (gp - gc[..., None, :]).norm(dim=-1), 0.0).amax(-1)
-    return gp, gc, gr
+    return valid, gp, gc, gr
 
 
 def _mark_inside(out, rows, T, p, kind, size, shrink: float, valid) -> torch.Tensor:
@@ -163,13 +166,9 @@ def any_point_in_primitives(
         raise ValueError(f"points have {Bp} rows but T_prim_frame {Bt}: use B or 1 of each")
     B = max(Bp, Bt)
     out = torch.zeros(B, dtype=torch.bool, device=points.device)
-    M = kind.numel()
-    if M == 0 or N == 0 or B == 0:
+    if kind.numel() == 0 or N == 0 or B == 0:
         return out
-    if groups is None:
-        groups = point_groups(points[0])
-    valid = groups >= 0
-    gp, gc, gr = _group_spheres(points, groups)  # (B, G, L, 3), (B, G, 3), (B, G)
+    valid, gp, gc, gr = _group_spheres(points, groups)  # (B, G, L, 3), (B, G, 3), (B, G)
     R_t = T[..., :3, :3]
     pc = -(R_t.transpose(-1, -2) @ T[..., :3, 3:])[..., 0]  # (B or 1, M, 3) primitive origins
     pr = _bounding_radius(kind, size.to(points)) + max(-shrink, 0.0)  # (M,)
@@ -218,13 +217,9 @@ def any_placed_point_in_primitives(
     points."""
     B = T_frame_points.shape[0]
     out = torch.zeros(B, dtype=torch.bool, device=points.device)
-    M = kind.numel()
-    if M == 0 or points.shape[0] == 0 or B == 0:
+    if kind.numel() == 0 or points.shape[0] == 0 or B == 0:
         return out
-    if groups is None:
-        groups = point_groups(points)
-    valid = groups >= 0
-    gp, gc, gr = _group_spheres(points, groups)  # (G, L, 3), (G, 3), (G,)
+    valid, gp, gc, gr = _group_spheres(points, groups)  # (G, L, 3), (G, 3), (G,)
     Tf = T_frame_points.to(points)
     T = T_prim_frame.to(points)
     # level 0: the whole set's sphere against each primitive, per placement: its centre's

@@ -23,6 +23,7 @@ import torch
 from .. import geometry as geo
 from ..events import ContactEvent, GroundTruth
 from ..planning import TouchCandidates
+from ..poke_geometry import PokeMix, poker_frame, shaft_radius
 from ..stroke import interpolate_path, push_direction, stroke_contact
 from . import noise as nz
 from ._common import (
@@ -52,7 +53,7 @@ __all__ = ["TouchRig", "TouchRigConfig", "TouchCandidates", "RigTruth", "build_t
 
 
 @dataclass(frozen=True)
-class TouchRigConfig:
+class TouchRigConfig(PokeMix):
     """Options of the touch rig (SI units, angles in radians).
 
     Candidates:
@@ -63,11 +64,8 @@ class TouchRigConfig:
         first_travel: ``travel`` of the standard first poke (longer: it should touch).
         path_poses: P, commanded hand poses along a stroke (evenly spaced, ends included).
         record_poses: hand poses kept in an event's ``poker.path`` (start to stop).
-        shaft_fraction: share of candidates that aim the poker's shaft, not its tip.
-        tip_tilt: largest angle between a tip poke's approach and the target's inward normal.
-        shaft_tilt: the same for shaft pokes (the poker's axis lies across the approach).
-        shaft_offset: range of the shaft point's distance from the poker's apex (m; inside
-            the poker's contact region, the last 20 mm of the shipped rod).
+        shaft_fraction, tip_tilt, shaft_tilt, shaft_offset: the candidates' mix of tip and
+            shaft pokes (:class:`~scope_torch.poke_geometry.PokeMix`).
         target_tol: with the nominal grasps the first contact must lie this close to the
             target (on the tool) and to the aimed point (on the poker), m.
         keepout_margin: the nominal poker stays this far from the holding hand's hardware
@@ -88,10 +86,6 @@ class TouchRigConfig:
     first_travel: float = 0.03
     path_poses: int = 16
     record_poses: int = 12
-    shaft_fraction: float = 1.0 / 3.0
-    tip_tilt: float = math.radians(30.0)
-    shaft_tilt: float = math.radians(20.0)
-    shaft_offset: tuple[float, float] = (0.006, 0.016)
     target_tol: float = 0.003
     keepout_margin: float = 0.01
     max_joint_step: float = 0.15
@@ -102,6 +96,7 @@ class TouchRigConfig:
     sim: DualArmConfig = field(default_factory=DualArmConfig)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         k = self.n_candidates
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
             raise ValueError(f"n_candidates must be an integer >= 1, got {k!r}")
@@ -116,11 +111,6 @@ class TouchRigConfig:
         for name in ("proposal_batch", "check_chunk", "max_rounds", "substeps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1")
-        if not 0.0 <= self.shaft_fraction <= 1.0:
-            raise ValueError("shaft_fraction must be in [0, 1]")
-        lo, hi = (float(x) for x in self.shaft_offset)
-        if not 0 <= lo <= hi:
-            raise ValueError("shaft_offset must satisfy 0 <= low <= high")
         if not isinstance(self.sim, DualArmConfig):
             raise TypeError(f"sim must be a DualArmConfig, got {type(self.sim).__name__}")
 
@@ -133,16 +123,6 @@ class RigTruth:
     T_ee_obj: dict[str, torch.Tensor]
     xzt: dict[str, torch.Tensor]
     T_cal: dict[str, torch.Tensor]
-
-
-def _check_index(i: Any, n: int, name: str) -> int:
-    if isinstance(i, torch.Tensor) and i.numel() == 1 and not i.is_floating_point():
-        i = int(i)
-    if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
-        raise TypeError(f"{name} must be an integer candidate index in [0, {n - 1}], got {i!r}")
-    if not 0 <= int(i) < n:
-        raise IndexError(f"{name} = {int(i)} is out of range: candidates are 0 .. {n - 1}")
-    return int(i)
 
 
 def _take(prop: dict[str, Any], idx: torch.Tensor) -> dict[str, Any]:
@@ -255,26 +235,11 @@ class TouchRig:
 
     # -- what the robot knows ------------------------------------------------------------
     def _setup_poker_geometry(self) -> None:
-        pk = self.poker
-        T = pk.T_ee_obj_nominal.to(torch.float64)
-        self._axis_po = T[2, :3]  # E's z in the poker's object frame
-        self._y_po = T[1, :3]
-        pts = pk.surface_points.to(torch.float64)
-        reg = pk.contact_region.to(torch.bool)
-        h = pts @ self._axis_po
-        i = int(torch.nonzero(reg)[:, 0][h[reg].argmax()])
-        self._apex = pts[i]
-        self._reg_pts = pts[reg]
-        self._u0 = _perp(self._axis_po, T[0, :3])
-
-    def _shaft_radius(self, offset: torch.Tensor) -> torch.Tensor:
-        """``(B,)`` the rod's radius ``offset`` behind the apex (contact-region samples)."""
-        rel = self._reg_pts - self._apex
-        along = -(rel @ self._axis_po)  # (N,) distance behind the apex
-        radial = (rel + along[:, None] * self._axis_po).norm(dim=-1)
-        near = (along[None] - offset[:, None]).abs() < 1e-3
-        r = torch.where(near, radial[None], torch.zeros_like(radial)[None]).amax(-1)
-        return r
+        self._frame = poker_frame(self.poker)
+        self._axis_po = self._frame["axis"]  # E's z in the poker's object frame
+        self._y_po = self.poker.T_ee_obj_nominal.to(torch.float64)[1, :3]
+        self._apex = self._frame["apex"]
+        self._u0 = self._frame["u0"]
 
     def _tool_hand(self, g) -> tuple[torch.Tensor, torch.Tensor]:
         """The holding hand's pose (jittered, rolled and tilted about the rig's home pose like
@@ -343,7 +308,10 @@ class TouchRig:
         aim = (
             self._apex
             - off[:, None] * a_po
-            + (torch.where(shaft, self._shaft_radius(off), torch.zeros_like(off))[:, None] * u_po)
+            + (
+                torch.where(shaft, shaft_radius(self._frame, off), torch.zeros_like(off))[:, None]
+                * u_po
+            )
         )
         part = ["shaft" if b else "tip" for b in shaft.tolist()]
         return {
@@ -578,7 +546,7 @@ class TouchRig:
         line = cand[p[cand, 1].abs() <= p[cand, 1].abs().min() + 1.5e-3]
         line = line[p[line, 0].abs().argsort(stable=True)]
         # the tip (its radius at the apex region) with the keep-out margin clear of the fingers
-        r_tip = float(self._shaft_radius(torch.tensor([0.004], dtype=torch.float64))[0])
+        r_tip = float(shaft_radius(self._frame, torch.tensor([0.004], dtype=torch.float64))[0])
         line = line[p[line, 0].abs() >= FINGER_HALF_X + cfg.keepout_margin + r_tip]
         degs = [0.0] + [s * a for a in range(10, 70, 10) for s in (1.0, -1.0)]
         th = torch.tensor([math.radians(a) for a in degs], dtype=torch.float64)
@@ -674,8 +642,8 @@ class TouchRig:
                 )
             cand, index = i, None
         else:
-            index = _check_index(i, len(self.candidates), "i")
-            cand = self.candidates[index]
+            cand = self.candidates[i]  # checks the index
+            index = int(i)
         g = _stream(self.truth_seed, 2, self.n_touches)
         with single_thread():
             ev = self._execute(cand, g)
