@@ -36,6 +36,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "observer",
         "particle_filter",
         "point_index",
+        "poke_geometry",
         "pose_prior",
         "pose_search",
         "progress",
