@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -1150,7 +1151,51 @@ class Scope:
             return lp["poker"] + lp["tool"]
         return lp["poker"][..., :, None] + lp["tool"][..., None, :]
 
-    def _search(
+    def touch_score(
+        self, touches: list[ContactEvent], xzt: dict[str, torch.Tensor]
+    ) -> torch.Tensor:
+        """The several-touch pose search's objective ``S`` (:mod:`scope_torch.pose_search`) of
+        pose pairs on a sequence of touches: pair ``i`` is ``(xzt["poker"][..., i, :],
+        xzt["tool"][..., i, :])``, both ``(*B, N, 3)`` in-hand ``(x, z, theta)``; returns ``(*B,
+        N)``, lower is better, ``inf`` for an invalid grasp. The sum over the touches the
+        search scores as hits of the joint contact loss (``ScopeConfig.search``'s model), plus
+        ``eta_miss`` times the misses' free space and the prior term: what the search
+        minimises and the chains sample ``exp(spread * S)`` of. E.g. the truth's score against
+        the estimate's (``xzt=result.estimate_xzt()`` with a pair axis) says whether the
+        objective or the search limits an estimate."""
+        c = self.config
+        if c.search is None:
+            raise ValueError("touch_score needs ScopeConfig.search (the pose search's model)")
+        if isinstance(touches, ContactEvent):
+            touches = [touches]
+        soft_ok = c.soft_touch != "refuse"
+        self._check_touches(list(touches), soft_ok)
+        touches = list(touches)
+        event = touches[0]
+        dtype = event.poker.wrench.dtype
+        B = tuple(event.batch_shape)
+        for k in OBJECTS:
+            v = xzt.get(k) if isinstance(xzt, dict) else None
+            if not isinstance(v, torch.Tensor) or v.dim() != len(B) + 2 or v.shape[-1] != 3:
+                raise ValueError(f"xzt[{k!r}] must be a tensor of shape (*B, N, 3) with B = {B}")
+            if tuple(v.shape[: len(B)]) != B or v.dtype != dtype:
+                raise ValueError(
+                    f"xzt[{k!r}] must have batch {B} and dtype {dtype}, got "
+                    f"{tuple(v.shape)} {v.dtype}"
+                )
+        if xzt["poker"].shape != xzt["tool"].shape:
+            raise ValueError("xzt['poker'] and xzt['tool'] must have the same shape")
+        ev = self._stack_touches(touches)
+        miss = torch.as_tensor(ev.miss, device=ev.poker.device).expand(ev.batch_shape)
+        search = self._touch_roles(touches)["search"] if soft_ok else ~miss
+        nominal = {
+            k: torch.as_tensor(getattr(event, k).object.T_ee_obj_nominal).to(dtype) for k in OBJECTS
+        }
+        score = self._objective(ev, event, miss, search.to(dtype), nominal, None)
+        with torch.no_grad():
+            return score(xzt["poker"], xzt["tool"], pairwise=True)
+
+    def _objective(
         self,
         ev: ContactEvent,
         event0: ContactEvent,
@@ -1158,12 +1203,10 @@ class Scope:
         hit_w: torch.Tensor,
         nominal: dict[str, torch.Tensor],
         pen_set: PointClusters | None,
-        start: dict[str, torch.Tensor],
-        gen: torch.Generator,
-    ) -> Any:
-        """The several-touch pose search (:mod:`scope_torch.pose_search`) from the kept pairs:
-        every pair scored by its summed joint contact loss over the touches that hit, the
-        misses' free space, the optional prior term, and grasp validity."""
+    ) -> Callable[..., torch.Tensor]:
+        """The pose search's ``score(xp, xt, pairwise=False)``: every pair's summed joint
+        contact loss over the touches that hit, the misses' free space, the optional prior
+        term, and grasp validity (``inf`` where invalid)."""
         c, s = self.config, self.config.search
         B = tuple(event0.batch_shape)
         nb, K = len(B), ev.batch_shape[-1]
@@ -1207,6 +1250,23 @@ class Scope:
             ok = vp & vt if pairwise else vp[..., :, None] & vt[..., None, :]
             return torch.where(ok, S, torch.full((), math.inf, dtype=S.dtype, device=S.device))
 
+        return score
+
+    def _search(
+        self,
+        ev: ContactEvent,
+        event0: ContactEvent,
+        miss: torch.Tensor,
+        hit_w: torch.Tensor,
+        nominal: dict[str, torch.Tensor],
+        pen_set: PointClusters | None,
+        start: dict[str, torch.Tensor],
+        gen: torch.Generator,
+    ) -> Any:
+        """The several-touch pose search (:mod:`scope_torch.pose_search`) from the kept pairs,
+        on :meth:`_objective`'s score."""
+        c, s = self.config, self.config.search
+        score = self._objective(ev, event0, miss, hit_w, nominal, pen_set)
         dtype = nominal["poker"].dtype
         dev = nominal["poker"].device
         box = {k: torch.tensor(c.init_box[k], dtype=dtype, device=dev) for k in OBJECTS}

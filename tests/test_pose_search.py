@@ -519,6 +519,27 @@ def test_posterior_chains_in_scope(touches, chained, searched):
     assert torch.equal(e0["poker"], want)
 
 
+def test_touch_score_is_the_objective_the_chains_sampled(touches, chained):
+    """Scope.touch_score, the public objective: at the posterior samples it equals the scores
+    the chains recorded (the same terms, another batch layout: 1e-12 relative covers a
+    reordered reduction), an invalid grasp scores inf, and bad input is refused before work."""
+    cfg, r = chained
+    sc = Scope(cfg)
+    xzt = {k: r.poses[k].xzt for k in ("poker", "tool")}
+    got = sc.touch_score(touches, xzt)
+    torch.testing.assert_close(got, r.posterior["score"], rtol=1e-12, atol=1e-12)
+    far = {"poker": xzt["poker"], "tool": xzt["tool"] + torch.tensor([0.0, 0.0, math.pi], dtype=D)}
+    away = sc.touch_score(touches, {k: v[:1] for k, v in far.items()})
+    tool_ok = sc._valid("tool", touches[0].tool, far["tool"][:1])
+    assert bool(torch.isinf(away).eq(~tool_ok).all())
+    with pytest.raises(ValueError, match=r"xzt\['tool'\] must be a tensor of shape"):
+        sc.touch_score(touches, {"poker": xzt["poker"], "tool": xzt["tool"][0]})
+    with pytest.raises(ValueError, match="dtype"):
+        sc.touch_score(touches, {k: v.float() for k, v in xzt.items()})
+    with pytest.raises(ValueError, match="needs ScopeConfig.search"):
+        Scope(ScopeConfig(**FAST, search=None)).touch_score(touches, xzt)
+
+
 def test_chains_with_a_learned_prior_term(touches):
     """With a prior and eta_prior > 0 the chains score log p pairwise: equal to the diagonal of
     the full prior table (the same network outputs, another layout), and a run completes with
