@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from helpers import push_trajectory
 
 from scope_torch.robot import load_robot
 
@@ -19,3 +20,9 @@ def one_thread():
 @pytest.fixture(scope="module")
 def panda():
     return load_robot("panda")
+
+
+@pytest.fixture(scope="module")
+def traj(panda):
+    """The simulated push of ``helpers.push_trajectory`` (two trajectories at once)."""
+    return push_trajectory(panda)

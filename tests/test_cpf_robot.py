@@ -9,13 +9,13 @@ import math
 
 import pytest
 import torch
+from helpers import SMALL_ROBOT_CPF
 
 from scope_torch.cpf import NoContactError
 from scope_torch.cpf_robot import RobotCPF, RobotCPFConfig, TrialGrid
 from scope_torch.sim.link_contacts import sample_link_contacts
 
 D = torch.float64
-SMALL = RobotCPFConfig(n_particles=50, n_init=1000, n_steps=15)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -52,7 +52,9 @@ def noiseless(panda):
 
 def test_concentrates_on_true_link_and_point(panda, noiseless):
     q, links, x, f, tau = noiseless
-    bel = RobotCPF(SMALL).run(panda, q, tau, 1e-3, generator=torch.Generator().manual_seed(0))
+    bel = RobotCPF(SMALL_ROBOT_CPF).run(
+        panda, q, tau, 1e-3, generator=torch.Generator().manual_seed(0)
+    )
     assert bel.points.shape == (6, 50, 3)
     err = (bel.mean_point() - x).norm(dim=-1)
     print("noiseless errors (mm):", [round(float(e) * 1000, 2) for e in err])
@@ -91,7 +93,7 @@ def test_batched_equals_one_at_a_time_and_reproducible(panda, noiseless):
 
 def test_gain_std_inflates_the_noise(panda, noiseless):
     q, _, _, _, tau = noiseless
-    _, _, s0 = RobotCPF(SMALL)._check(panda, q, tau, 0.05)
+    _, _, s0 = RobotCPF(SMALL_ROBOT_CPF)._check(panda, q, tau, 0.05)
     _, _, s1 = RobotCPF(RobotCPFConfig(gain_std=0.1))._check(panda, q, tau, 0.05)
     assert torch.allclose(s0, torch.full_like(tau, 0.05))
     assert torch.allclose(s1, (0.05**2 + (0.1 * tau) ** 2).sqrt())
@@ -124,7 +126,7 @@ def test_series_concentrates_on_true_point(panda, noiseless):
     g = torch.Generator().manual_seed(2)
     series = tau[:, None] + 1e-3 * torch.randn(6, T, 7, generator=g, dtype=D)
     t = torch.arange(T, dtype=D) * 1e-3
-    bel = RobotCPF(SMALL).run_series(panda, q, series, 1e-3, generator=g, t=t)
+    bel = RobotCPF(SMALL_ROBOT_CPF).run_series(panda, q, series, 1e-3, generator=g, t=t)
     err = (bel.mean_point() - x).norm(dim=-1)
     print("series noiseless errors (mm):", [round(float(e) * 1000, 2) for e in err])
     assert float(err.median()) < 0.005
@@ -167,7 +169,7 @@ def test_restricted_links_and_bad_inputs(panda, noiseless):
     assert set(bel.link.flatten().tolist()) == {bel.link_names.index("panda_link7")}
     with pytest.raises(ValueError, match="no surface samples on link"):
         RobotCPF(RobotCPFConfig(links=("panda_link0",))).run(panda, q[0], tau[0], 0.01)
-    run = RobotCPF(SMALL).run
+    run = RobotCPF(SMALL_ROBOT_CPF).run
     with pytest.raises(ValueError, match="gamma must have the shape of q"):
         run(panda, q[:2], tau[:3], 0.1)
     bad = tau[0].clone()
@@ -182,7 +184,7 @@ def test_restricted_links_and_bad_inputs(panda, noiseless):
         run(panda, q[0], torch.zeros(7, dtype=D), 0.1)
     with pytest.raises(ValueError, match="shape"):
         run(panda, q[0, :6], tau[0, :6], 0.1)
-    draws = RobotCPF(SMALL).draw((2,))
+    draws = RobotCPF(SMALL_ROBOT_CPF).draw((2,))
     with pytest.raises(ValueError, match="draws do not match"):
         run(panda, q[:3], tau[:3], 0.1, draws=draws)
     for kw in ({"n_particles": 0}, {"n_init": 10}, {"n_edges": 2}, {"mu": -1.0},

@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import SMALL_SCOPE
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
-
-SMALL = dict(n_os=3, n_cs=8, n_clp=8, n_opp=4)
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +32,7 @@ def test_scope_runs_on_cuda(events):
     from scope_torch.scope import Scope, ScopeConfig
 
     ev = events.to(device="cuda")
-    res = Scope(ScopeConfig(**SMALL)).run_batch(ev, seed=0)
+    res = Scope(ScopeConfig(**SMALL_SCOPE)).run_batch(ev, seed=0)
     _on(res, "cuda")
     assert res.estimate()["tool"].shape == (3, 4, 4)
 
@@ -42,7 +41,7 @@ def test_refinement_runs_on_cuda(events):
     from scope_torch.refine import RefineConfig
     from scope_torch.scope import Scope, ScopeConfig
 
-    cfg = ScopeConfig(refine=RefineConfig(steps=2, top_k=2), **SMALL)
+    cfg = ScopeConfig(refine=RefineConfig(steps=2, top_k=2), **SMALL_SCOPE)
     res = Scope(cfg).run_batch(events.to(device="cuda"), seed=0)
     _on(res, "cuda")
 
@@ -51,7 +50,7 @@ def test_box_prior_and_memory_run_on_cuda(events):
     from scope_torch.pose_prior import UniformBoxPrior
     from scope_torch.scope import Scope, ScopeConfig
 
-    cfg = ScopeConfig(**SMALL)
+    cfg = ScopeConfig(**SMALL_SCOPE)
     ev = events.to(device="cuda")
     prior = UniformBoxPrior.from_config(cfg)
     g = torch.Generator(device="cuda").manual_seed(0)

@@ -7,19 +7,18 @@ import json
 import math
 
 import pytest
+from helpers import TINY_MDN
 
 from scope_torch.cli import main
 from scope_torch.experiments import prior, train_prior
-from scope_torch.priors import MDNConfig
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-TINY = MDNConfig(n_components=3, hidden=16, layers=1)
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     d = tmp_path_factory.mktemp("prior")
-    res = train_prior.run(4, d / "p.pt", seed=0, epochs=2, val_events=2, config=TINY)
+    res = train_prior.run(4, d / "p.pt", seed=0, epochs=2, val_events=2, config=TINY_MDN)
     assert res["seed"] == 0 and res["streams"] and math.isfinite(res["val_nll"])
     assert "checkpoint: " in train_prior.format(res)
     return d / "p.pt"

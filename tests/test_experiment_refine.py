@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import pytest
+from helpers import SMALL_SCOPE
 
 from scope_torch import metrics
 from scope_torch import refine as refine_module
@@ -16,15 +17,14 @@ from scope_torch.refine import RefineConfig
 from scope_torch.scope import Scope, ScopeConfig
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-SMALL = dict(n_os=3, n_cs=8, n_clp=8, n_opp=4)
 
 
 def test_eval_refine_and_format():
     hook = refine_module.refine_kept
-    res = run(trials=2, seed=1, refine_config=RefineConfig(steps=2), repeats=2, **SMALL)
+    res = run(trials=2, seed=1, refine_config=RefineConfig(steps=2), repeats=2, **SMALL_SCOPE)
     assert refine_module.refine_kept is hook  # no monkeypatching
     assert set(res) >= {"base", "refined", "time_ratio", "trials", "seed", "options"}
-    assert res["trials"] == 2 and res["seed"] == 1 and res["options"]["overrides"] == SMALL
+    assert res["trials"] == 2 and res["seed"] == 1 and res["options"]["overrides"] == SMALL_SCOPE
     for name in ("base", "refined"):
         assert math.isfinite(res[name]["e_agg"])
         assert set(res[name]) >= {"poker_trans_cm", "tool_rot_deg", "e_agg", "elapsed_s"}
@@ -33,7 +33,7 @@ def test_eval_refine_and_format():
     assert res["refined"]["elapsed_s"] == min(res["refined"]["elapsed_all_s"])
     assert res["refine_score_after"] <= res["refine_score_before"]
     ev = sample_events(2, 1)
-    out = Scope(ScopeConfig(**SMALL)).run_batch(ev, seed=1)
+    out = Scope(ScopeConfig(**SMALL_SCOPE)).run_batch(ev, seed=1)
     want = summary_row(metrics.pose_errors(out, ev.truth), out.radius_of_gyration)
     assert res["base"]["e_agg"] == pytest.approx(want["e_agg"], abs=1e-9)
     text = format(res)

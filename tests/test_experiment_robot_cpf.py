@@ -6,6 +6,7 @@ import argparse
 import json
 
 import pytest
+from helpers import SMALL_ROBOT_CPF
 
 from scope_torch.cpf_robot import RobotCPFConfig
 from scope_torch.experiments.robot_cpf import (
@@ -16,21 +17,19 @@ from scope_torch.experiments.robot_cpf import (
     run,
 )
 
-SMALL = RobotCPFConfig(n_particles=50, n_init=1000, n_steps=15)
-
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_noisy_contacts_stay_close(panda):
     """Franka-like torque noise on links 5-7 and the hand: one noisy residual sample gives a
     few centimetres at most; the simulator's 100-sample contact window well under one."""
-    res = run(trials=8, seed=0, config=SMALL, measurement="sample")
+    res = run(trials=8, seed=0, config=SMALL_ROBOT_CPF, measurement="sample")
     print(format(res))
     assert res["trials"] == 8 and set(res["per_link"]) <= set(EVAL_LINKS)
     assert res["median_error_cm"] < 3.0
     text = format(res)
     assert "mean (cm)" in text and "all" in text and "one residual sample" in text
-    cfg = RobotCPFConfig(**{**SMALL.__dict__, "qp_scale": 1.0, "gain_std": 0.02})
+    cfg = RobotCPFConfig(**{**SMALL_ROBOT_CPF.__dict__, "qp_scale": 1.0, "gain_std": 0.02})
     win = run(trials=8, seed=0, config=cfg)
     print(format(win))
     assert win["measurement"] == "window" and "contact window" in format(win)

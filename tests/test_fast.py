@@ -22,6 +22,7 @@ import warnings
 
 import pytest
 import torch
+from helpers import random_rotations
 
 import scope_torch as st
 from scope_torch import fast, sim
@@ -115,13 +116,6 @@ def both_paths(calls, kernels, fn):
     return a, b
 
 
-def random_rotations(n, g):
-    Q, R = torch.linalg.qr(torch.randn(n, 3, 3, generator=g, dtype=D))
-    Q = Q * torch.sign(torch.diagonal(R, dim1=-2, dim2=-1))[:, None, :]
-    Q[torch.linalg.det(Q) < 0, :, 0] *= -1  # proper rotations
-    return Q
-
-
 def cpf_problems(n, seed):
     """Random friction-cone problems built like CPFGrasp's: a contact frame R and a point p
     (~5 cm) in the hand frame, the wrench of a ~5 N force at that point plus sensor noise, and
@@ -147,7 +141,7 @@ def test_cone_fit_matches_the_certified_solver_on_random_problems(kernel_calls):
     by the same closed-form candidates; they differ in float64 rounding only (operation order,
     and the eager solver's refinement step). cond(M) is <= ~1e2 for these problems, so forces
     differ by ~eps * cond * |f| ~ 1e-13 |f| and costs (evaluated from the residual) by ~eps *
-    w^T W w ~ 1e-12 absolute (measured: 5e-14 relative cost, 1e-13 relative force). 1e-9 leaves
+    w^T W w ~ 1e-12 absolute (measured: 3e-14 relative cost, 1e-13 relative force). 1e-9 leaves
     four orders of magnitude, while the wrong candidate (face instead of edge, ...) would
     change the cost at O(1) relative."""
     R, p, w, W = cpf_problems(4000, seed=0)
@@ -220,8 +214,8 @@ def _constructed(kind, n, seed):
 def test_cone_fit_hits_each_branch_of_the_cone(kind, support):
     """Constructed problems with a known optimum on each branch: the eager solver's support
     confirms the branch; the kernel's force and cost equal the known optimum and the eager
-    solver's (same rounding-level tolerances as above; measured <= 1.6e-14 N from the known
-    optimum, <= 5.5e-14 relative cost)."""
+    solver's (same rounding-level tolerances as above; measured <= 4.1e-14 N from the known
+    optimum, <= 3.5e-14 relative cost)."""
     R, p, w, W, cone, f_opt, cost_opt = _constructed(kind, 200, seed=1)
     ref = cone_nnls_from_frame(R, p, cone, w, W)
     assert bool(((ref.alpha > 0).sum(-1) == support).all()), kind
@@ -231,7 +225,9 @@ def test_cone_fit_hits_each_branch_of_the_cone(kind, support):
     torch.testing.assert_close(force / scale_f, ref.force / scale_f, rtol=0, atol=1e-9)
     torch.testing.assert_close(cost, cost_opt, rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(cost, ref.cost, rtol=1e-9, atol=1e-9)
-    assert bool((cost > 0.05).all())  # not a comparison of zeros: the z component costs
+    # not a comparison of zeros: the z component costs (a weighted chi-square with 3 degrees of
+    # freedom, so one of 200 problems can fall to ~0.02; 1e-3 is 1e6 x the atol above)
+    assert bool((cost > 1e-3).all())
     if kind == "apex":
         assert bool((force == 0).all())
         torch.testing.assert_close(cost, (W * w * w).sum(-1), rtol=1e-12, atol=0)
@@ -242,9 +238,9 @@ def test_cone_fit_float32():
     """float32 kernel against the float64 solution of the same (float32-rounded) problems.
 
     The cost is a weighted residual norm: rounding the residual's terms costs ~eps32 *
-    |W^1/2 w|^2 absolute (measured <= 1.7e-7 w^T W w ~ 1.4 eps32 w^T W w), so the tolerance is
-    64 eps32 w^T W w. Forces carry ~eps32 cond(M) |f| (cond <= ~1e2; measured 5.5e-5 relative
-    to max(|f|, 1e-3 N), 2.4e-5 N absolute): 1e-3 (|f| + 1 N)."""
+    |W^1/2 w|^2 absolute (measured <= 1.6e-7 w^T W w ~ 1.3 eps32 w^T W w), so the tolerance is
+    64 eps32 w^T W w. Forces carry ~eps32 cond(M) |f| (cond <= ~1e2; measured 4.1e-5 relative
+    to max(|f|, 1e-3 N), 1.5e-4 N absolute): 1e-3 (|f| + 1 N)."""
     R, p, w, W = (t.to(F) for t in cpf_problems(2000, seed=2))
     cone32 = FrictionCone(0.4, 8, dtype=F)
     force, cost = fast.cone_fit(R, p, cone32, w, W)

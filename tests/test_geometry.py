@@ -4,24 +4,11 @@ import math
 
 import pytest
 import torch
+from helpers import random_rotations
 
 from scope_torch import geometry as g
 
 D = torch.float64
-
-
-def random_rotations(n: int, gen: torch.Generator) -> torch.Tensor:
-    q = torch.randn(n, 4, dtype=D, generator=gen)
-    q = q / q.norm(dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        (
-            torch.stack((1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)), -1),
-            torch.stack((2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)), -1),
-            torch.stack((2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)), -1),
-        ),
-        -2,
-    )
 
 
 def random_transforms(n: int, seed: int = 0) -> torch.Tensor:

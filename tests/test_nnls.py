@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 import scipy.optimize as so
 import torch
+from helpers import random_rotations
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from torch.autograd import gradcheck
@@ -46,26 +47,6 @@ RTOL = 1e-8
 
 # ---------------------------------------------------------------------------------------------
 # helpers
-
-
-def rand_rot(B: int, g: torch.Generator, dtype=D) -> torch.Tensor:
-    q = torch.randn(B, 4, dtype=dtype, generator=g)
-    q = q / q.norm(dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        (
-            1 - 2 * (y * y + z * z),
-            2 * (x * y - z * w),
-            2 * (x * z + y * w),
-            2 * (x * y + z * w),
-            1 - 2 * (x * x + z * z),
-            2 * (y * z - x * w),
-            2 * (x * z - y * w),
-            2 * (y * z + x * w),
-            1 - 2 * (x * x + y * y),
-        ),
-        -1,
-    ).reshape(B, 3, 3)
 
 
 def whiten(A: torch.Tensor, b: torch.Tensor, W: torch.Tensor | None):
@@ -158,7 +139,7 @@ def cone_batch(g: torch.Generator, B: int = 4000, batched_mu: bool = True):
     """Random contacts: rotations, points within +-0.1 m, mu in 0.2..1.5, weights 1e-4..1e4;
     wrenches consistent with the cone (interior, exact face, exact edge), near-consistent and
     random, over scales 1e-6..1e6."""
-    R = rand_rot(B, g)
+    R = random_rotations(B, g)
     p = (2 * torch.rand(B, 3, dtype=D, generator=g) - 1) * 0.1
     mu = 0.2 + 1.3 * torch.rand(B, dtype=D, generator=g)
     E = friction_cone_edges(mu, 8) if batched_mu else friction_cone_edges(0.7, 8, dtype=D)
@@ -213,7 +194,7 @@ def test_friction_cone_edges_rejects_bad_mu(mu):
 
 def test_contact_wrench_basis():
     g = torch.Generator().manual_seed(0)
-    R = rand_rot(7, g)
+    R = random_rotations(7, g)
     p = torch.randn(7, 3, dtype=D, generator=g)
     f = torch.randn(7, 3, dtype=D, generator=g)
     G = contact_wrench_basis(R, p)
@@ -447,7 +428,7 @@ def test_cone_nnls_kkt():
 def test_cone_nnls_interior_zero_residual_and_fan():
     g = torch.Generator().manual_seed(14)
     B = 500
-    R = rand_rot(B, g)
+    R = random_rotations(B, g)
     p = (2 * torch.rand(B, 3, dtype=D, generator=g) - 1) * 0.1
     E = friction_cone_edges(0.8, 8, dtype=D)
     G = contact_wrench_basis(R, p)
@@ -497,7 +478,7 @@ def test_cone_nnls_exact_ties_symmetric():
 def test_cone_nnls_other_edge_counts(n_f):
     g = torch.Generator().manual_seed(20 + n_f)
     B = 800
-    R = rand_rot(B, g)
+    R = random_rotations(B, g)
     p = (2 * torch.rand(B, 3, dtype=D, generator=g) - 1) * 0.1
     E = friction_cone_edges(0.6, n_f, dtype=D)
     G = contact_wrench_basis(R, p)
@@ -512,7 +493,7 @@ def test_cone_nnls_other_edge_counts(n_f):
 def test_cone_nnls_full_weight_and_broadcasting():
     g = torch.Generator().manual_seed(30)
     B, K = 40, 7
-    R = rand_rot(B, g)
+    R = random_rotations(B, g)
     p = (2 * torch.rand(B, 3, dtype=D, generator=g) - 1) * 0.1
     E = friction_cone_edges(0.9, 8, dtype=D)
     S = torch.randn(6, 6, dtype=D, generator=g)
@@ -591,7 +572,7 @@ def test_cone_constants_cache_follows_inplace_edits():
 
 def _small_cone_problem(seed: int, B: int = 12):
     g = torch.Generator().manual_seed(seed)
-    R = rand_rot(B, g)
+    R = random_rotations(B, g)
     p = (2 * torch.rand(B, 3, dtype=D, generator=g) - 1) * 0.1
     E = friction_cone_edges(0.6, 8, dtype=D)
     G = contact_wrench_basis(R, p)
@@ -751,7 +732,7 @@ def test_bad_inputs_cone():
 def test_property_cone_optimal_against_feasible_points(seed, mu, n_f, log_w):
     g = torch.Generator().manual_seed(seed)
     B = 16
-    R = rand_rot(B, g)
+    R = random_rotations(B, g)
     p = (2 * torch.rand(B, 3, dtype=D, generator=g) - 1) * 0.1
     E = friction_cone_edges(mu, n_f, dtype=D)
     G = contact_wrench_basis(R, p)
@@ -835,7 +816,7 @@ def test_friction_cone_owns_its_constants():
     torch.testing.assert_close(cone.edges, friction_cone_edges(0.4, 8, dtype=D), rtol=0, atol=0)
     assert cone.consts() is cone.consts() and cone.consts(torch.float32) is not cone.consts()
     g = torch.Generator().manual_seed(3)
-    R = torch.linalg.qr(torch.randn(50, 3, 3, generator=g, dtype=D)).Q
+    R = random_rotations(50, g)
     p = 0.05 * torch.randn(50, 3, generator=g, dtype=D)
     w = torch.randn(50, 6, generator=g, dtype=D)
     W = torch.rand(50, 6, generator=g, dtype=D) + 0.5

@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+from helpers import DT, Q0, T_OFF, T_ON
 
 from scope_torch.events import ArmMeasurement
 from scope_torch.observer import (
@@ -20,29 +21,9 @@ from scope_torch.sim.proprioception import JointPDController, simulate_contact_t
 
 D = torch.float64
 K = 50.0  # observer gain (1/s): time constant 20 ms
-T_ON, T_OFF, DUR, DT = 0.1, 0.45, 0.6, 0.001
-Q0 = torch.tensor(
-    [[0.1, -0.3, 0.2, -2.0, 0.1, 1.8, 0.5], [-0.4, 0.2, -0.3, -1.6, 0.6, 2.2, -0.7]], dtype=D
-)
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-@pytest.fixture(scope="module")
-def traj(panda):
-    """Two trajectories at once: a push on link 5 (first) and on link 5 at another q."""
-    force = torch.tensor([[3.0, -2.0, -10.0], [-6.0, 4.0, 5.0]], dtype=D)
-    return simulate_contact_trajectory(
-        panda,
-        Q0,
-        DUR,
-        DT,
-        external_wrench=force,
-        contact_point_link=("panda_link5", (0.0, 0.05, -0.1)),
-        t_on=T_ON,
-        t_off=T_OFF,
-    )
 
 
 def test_tracks_tau_ext_with_first_order_lag(panda, traj):

@@ -5,6 +5,7 @@ import math
 
 import pytest
 import torch
+from helpers import SMALL_SCOPE, TINY_MDN
 
 from scope_torch import sim
 from scope_torch.events import ContactEvent
@@ -22,8 +23,6 @@ from scope_torch.priors import (
 from scope_torch.scope import Scope, ScopeConfig
 
 D = torch.float64
-SMALL = dict(n_os=3, n_cs=8, n_clp=8, n_opp=4)
-TINY = MDNConfig(n_components=3, hidden=16, layers=1)
 
 
 @pytest.fixture(scope="module")
@@ -34,14 +33,14 @@ def dataset(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def trained(dataset):
-    model = MDNPrior(TINY, seed=0)
+    model = MDNPrior(TINY_MDN, seed=0)
     hist = train_prior(model, dataset, epochs=25, lr=1e-2, batch_size=3, seed=0)
     return model, hist
 
 
 def test_uniform_box_prior_reproduces_the_base_estimator_exactly(dataset):
     ev = dataset.events[:3]
-    cfg = ScopeConfig(**SMALL)
+    cfg = ScopeConfig(**SMALL_SCOPE)
     a = Scope(cfg).run_batch(ev, seed=5)
     b = Scope(cfg, prior=UniformBoxPrior.from_config(cfg)).run_batch(ev, seed=5)
     for k in ("poker", "tool"):
@@ -76,9 +75,9 @@ def test_features_never_read_the_truth(dataset):
     ev = dataset.events[:2]
     blind = ContactEvent(ev.poker, ev.tool, None, ev.info)
     for k in ("poker", "tool"):
-        f = context_features(ev, k, TINY.object_names)
-        assert f.shape == (2, TINY.n_features)
-        assert torch.equal(f, context_features(blind, k, TINY.object_names))
+        f = context_features(ev, k, TINY_MDN.object_names)
+        assert f.shape == (2, TINY_MDN.n_features)
+        assert torch.equal(f, context_features(blind, k, TINY_MDN.object_names))
         assert torch.isfinite(f).all()
 
 
@@ -101,12 +100,12 @@ def test_training_lowers_the_nll_and_samples_are_valid(dataset, trained):
     assert x1.shape == (4, 3)
     # the learned prior drives SCOPE, with and without its log-prior term in the score
     for eta in (0.0, 0.1):
-        res = Scope(ScopeConfig(eta_prior=eta, **SMALL), prior=model).run_batch(ev, seed=0)
+        res = Scope(ScopeConfig(eta_prior=eta, **SMALL_SCOPE), prior=model).run_batch(ev, seed=0)
         assert res.estimate()["tool"].shape == (3, 4, 4)
 
 
 def test_log_prob_gradient_matches_finite_differences(dataset, trained):
-    model = MDNPrior(TINY, seed=3)
+    model = MDNPrior(TINY_MDN, seed=3)
     model.load_state_dict(trained[0].state_dict())
     model.to(D)
     ev = dataset.events[:2]
@@ -137,11 +136,11 @@ def test_dataset_round_trip_and_callbacks_and_checkpoints(tmp_path, dataset):
     for k in ("poker", "tool"):
         assert torch.allclose(back.targets(k), dataset.targets(k))
         assert torch.allclose(
-            back.features(k, TINY.object_names), dataset.features(k, TINY.object_names)
+            back.features(k, TINY_MDN.object_names), dataset.features(k, TINY_MDN.object_names)
         )
     seen = []
     ck = tmp_path / "ck.pt"
-    model = MDNPrior(TINY, seed=1)
+    model = MDNPrior(TINY_MDN, seed=1)
     hist = train_prior(
         model,
         dataset,
@@ -156,7 +155,7 @@ def test_dataset_round_trip_and_callbacks_and_checkpoints(tmp_path, dataset):
     assert all({"step", "epoch", "loss"} <= set(d) for d in seen)
     assert ck.exists() and load_prior(ck).extra["epoch"] == hist["best_epoch"]
     # seeding: the same seed trains to the same weights
-    m2 = MDNPrior(TINY, seed=1)
+    m2 = MDNPrior(TINY_MDN, seed=1)
     train_prior(m2, dataset, epochs=2, batch_size=4, val_dataset=back)
     for (n1, p1), (_, p2) in zip(model.state_dict().items(), m2.state_dict().items(), strict=True):
         assert torch.equal(p1, p2), n1
@@ -168,7 +167,7 @@ def test_self_supervised_objective_lowers_its_loss(dataset):
     from scope_torch.priors import SelfSupervisedConfig, self_supervised_loss
 
     blind = PriorDataset(ContactEvent(dataset.events.poker, dataset.events.tool, None, {}))
-    model = MDNPrior(TINY, seed=0)
+    model = MDNPrior(TINY_MDN, seed=0)
     ss = SelfSupervisedConfig(n_contacts=8, penetration_points=32)
     cfg = ScopeConfig()
     idx = torch.arange(len(blind))
@@ -179,7 +178,7 @@ def test_self_supervised_objective_lowers_its_loss(dataset):
             return float(self_supervised_loss(model, blind, idx, g, ss, cfg))
 
     model.fit_normaliser(
-        torch.cat([blind.features(k, TINY.object_names) for k in ("poker", "tool")])
+        torch.cat([blind.features(k, TINY_MDN.object_names) for k in ("poker", "tool")])
     )
     before = loss()
     hist = train_prior(
@@ -246,7 +245,7 @@ def test_scope_always_holds_a_prior_and_the_box_prior_follows_the_event_device()
     from scope_torch import sim
     from scope_torch.pose_prior import UniformBoxPrior as Box
 
-    sc = Scope(ScopeConfig(**SMALL))
+    sc = Scope(ScopeConfig(**SMALL_SCOPE))
     assert isinstance(sc.init_prior, Box) and sc.prior is None
     assert sc.init_prior.init_box == {k: tuple(v) for k, v in sc.config.init_box.items()}
     ev = sim.sample_dual_arm_event(seed=2)

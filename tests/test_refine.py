@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from helpers import SMALL_SCOPE
 
 from scope_torch import geometry as geo
 from scope_torch import sim
@@ -28,7 +29,6 @@ from scope_torch.refine import (
 from scope_torch.scope import Scope, ScopeConfig
 
 D = torch.float64
-SMALL = dict(n_os=3, n_cs=8, n_clp=8, n_opp=4)
 FULL = ("penetration", "contact", "force", "cpf")
 
 
@@ -39,7 +39,7 @@ def events():
 
 @pytest.fixture(scope="module")
 def base_result(events):
-    return Scope(ScopeConfig(**SMALL)).run_batch(events, seed=0)
+    return Scope(ScopeConfig(**SMALL_SCOPE)).run_batch(events, seed=0)
 
 
 def _truth_xzt(events, k):
@@ -80,7 +80,7 @@ def test_term_gradients_match_finite_differences(events, term):
     torch.autograd.gradcheck = central differences against autograd)."""
     K = 2
     contacts = _contacts(events, K)
-    cfg = ScopeConfig(**SMALL)
+    cfg = ScopeConfig(**SMALL_SCOPE)
     rc = RefineConfig(margin=0.002)
     pen = events.poker.object.contact_points.to(D)  # the tip: where the overlap is
     x0 = _pairs_near_truth(events, K)
@@ -101,7 +101,7 @@ def test_objective_gradient_matches_central_differences(events):
     """The weighted total, by explicit central differences on single coordinates."""
     K = 2
     contacts = _contacts(events, K)
-    cfg = ScopeConfig(**SMALL)
+    cfg = ScopeConfig(**SMALL_SCOPE)
     rc = RefineConfig(terms=FULL, margin=0.002)
     x0 = _pairs_near_truth(events, K, seed=1)
     u = torch.stack((x0["poker"], x0["tool"]), -2).clone().requires_grad_(True)
@@ -184,7 +184,7 @@ def test_scope_hook(events, base_result):
     base = base_result
     for when in ("last", "every"):
         cfg = ScopeConfig(
-            refine=RefineConfig(steps=0, when=when, reweight=0.0, family_samples=0), **SMALL
+            refine=RefineConfig(steps=0, when=when, reweight=0.0, family_samples=0), **SMALL_SCOPE
         )
         same = Scope(cfg).run_batch(events, seed=0)
         for k in ("poker", "tool"):
@@ -192,9 +192,9 @@ def test_scope_hook(events, base_result):
             assert torch.equal(same.poses[k].T_ee_obj, base.poses[k].T_ee_obj)
             assert torch.equal(same.particles[k], base.particles[k])
             assert torch.equal(same.contacts[k].points_world, base.contacts[k].points_world)
-    for when, n_refined in (("last", 1), ("every", SMALL["n_os"])):
+    for when, n_refined in (("last", 1), ("every", SMALL_SCOPE["n_os"])):
         rc = RefineConfig(steps=4, when=when, top_k=2, terms=FULL, reweight=5.0)
-        res = Scope(ScopeConfig(refine=rc, **SMALL)).run_batch(events, seed=0)
+        res = Scope(ScopeConfig(refine=rc, **SMALL_SCOPE)).run_batch(events, seed=0)
         hs = [h for h in res.history if "refine_before" in h]
         assert len(hs) == n_refined
         for h in hs:
@@ -308,8 +308,8 @@ def test_family_mean_only_at_the_last_iteration(events):
     (the filter runs on refined pairs, as without it); batched equals one trial at a time."""
     rc0 = RefineConfig(steps=2, family_samples=0)
     rc1 = RefineConfig(steps=2, family_samples=16)
-    r0 = Scope(ScopeConfig(refine=rc0, **SMALL)).run_batch(events, seed=0)
-    r1 = Scope(ScopeConfig(refine=rc1, **SMALL)).run_batch(events, seed=0)
+    r0 = Scope(ScopeConfig(refine=rc0, **SMALL_SCOPE)).run_batch(events, seed=0)
+    r1 = Scope(ScopeConfig(refine=rc1, **SMALL_SCOPE)).run_batch(events, seed=0)
     for h0, h1 in zip(r0.history[:-1], r1.history[:-1], strict=True):
         for k in ("poker", "tool"):
             assert torch.equal(h0[f"xzt_{k}"], h1[f"xzt_{k}"])
@@ -321,7 +321,7 @@ def test_family_mean_only_at_the_last_iteration(events):
     for k in ("poker", "tool"):
         assert torch.equal(r1.poses[k].xzt, r1.history[-1][f"xzt_{k}"])
     # the hook with an explicit final flag, and batched vs per trial
-    cfg = ScopeConfig(refine=rc1, **SMALL)
+    cfg = ScopeConfig(refine=rc1, **SMALL_SCOPE)
     xzt = {k: r0.poses[k].xzt for k in ("poker", "tool")}
     lw = r0.poses["poker"].log_weights
     x_no, _, _, res_no = refine_kept(events, xzt, r0.contacts, lw, cfg, final=False)
@@ -433,8 +433,8 @@ def test_terms_are_the_pair_losses_of_the_registry_and_their_weights(events):
     contacts = _contacts(events, K)
     x0 = _pairs_near_truth(events, K, seed=2)
     for cfg, rc, w in (
-        (ScopeConfig(**SMALL, eta_c=7.0, eta_f=3.0), RefineConfig(terms=FULL), (7.0, 3.0)),
-        (ScopeConfig(**SMALL), RefineConfig(terms=FULL, eta_c=0.5, eta_f=0.25), (0.5, 0.25)),
+        (ScopeConfig(**SMALL_SCOPE, eta_c=7.0, eta_f=3.0), RefineConfig(terms=FULL), (7.0, 3.0)),
+        (ScopeConfig(**SMALL_SCOPE), RefineConfig(terms=FULL, eta_c=0.5, eta_f=0.25), (0.5, 0.25)),
     ):
         J, t = pair_objective(events, x0, contacts, cfg, rc)
         want = rc.grasp_weight * t["grasp"] + rc.eta_pen * t["penetration"]
@@ -495,7 +495,7 @@ def test_a_registered_smooth_loss_enters_the_score_and_the_refinement(events, pa
     with pytest.raises(ValueError, match="eta_cost_refine"):  # no such RefineConfig field
         RefineConfig(terms=("contact", "pair_cost"))
     # SCOPE: S_OPP with the new term, recorded per kept pair
-    cfg = _CostScopeConfig(losses=("penetration", "contact", "force", "pair_cost"), **SMALL)
+    cfg = _CostScopeConfig(losses=("penetration", "contact", "force", "pair_cost"), **SMALL_SCOPE)
     res = Scope(cfg).run_batch(events, seed=0)
     h = res.history[-1]
     want = cfg.eta_p * h["penetration"] + cfg.eta_c * h["contact"] + cfg.eta_f * h["force"]
@@ -549,7 +549,7 @@ def test_a_pair_loss_without_smooth_variant_is_skipped_by_the_refinement(events)
     K = 2
     contacts = _contacts(events, K)
     x0 = _pairs_near_truth(events, K, seed=4)
-    cfg = ScopeConfig(**SMALL)
+    cfg = ScopeConfig(**SMALL_SCOPE)
     J0, t0 = pair_objective(events, x0, contacts, cfg)
     all0 = pair_terms(events, x0, contacts, cfg)
 
