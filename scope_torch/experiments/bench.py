@@ -32,8 +32,8 @@ What is timed (median of repeated runs after a warm-up; SCOPE's eager ops on
 * **scaling**: trial time over N_opp and N_clp (two 1-D sweeps through the paper's point),
   split into CPFGrasp and pair-loss time, with log-log fitted exponents.
 
-cvxpy is in the ``bench`` extra (``pip install 'scope_torch[bench]'``) and is imported only
-for the reference part.
+The authors' way is :mod:`scope_torch.experiments.cvxpy_reference`; cvxpy is in the ``bench``
+extra (``pip install 'scope_torch[bench]'``) and is imported only for that part.
 """
 
 from __future__ import annotations
@@ -54,12 +54,11 @@ import torch
 from .. import fast, sim
 from .. import geometry as geo
 from ..cone import FrictionCone, cone_nnls_from_frame, contact_wrench_basis, friction_cone_edges
-from ..cpf import CPFGrasp
 from ..nnls import nnls
 from ..progress import progress
 from ..scope import Scope, ScopeConfig
+from .args import nonnegative_int
 from .common import (
-    CLIError,
     add_common,
     add_device,
     formatter,
@@ -70,6 +69,7 @@ from .common import (
     write_json,
 )
 from .common import log as _log
+from .cvxpy_reference import run_reference
 
 __all__ = [
     "add_parser",
@@ -78,8 +78,6 @@ __all__ = [
     "run_bench",
     "format_bench",
     "cpu_model",
-    "reference_problems",
-    "solve_cvxpy",
     "add_commands",
 ]
 
@@ -381,136 +379,6 @@ def _bench_nnls(event: Any, cfg: Any, n: int, repeats: int, device: torch.device
     return rates, small, sizes
 
 
-def reference_problems(
-    event: Any, cfg: Any, T_hyp: dict[str, torch.Tensor], n: int, seed: int = 0
-) -> list[dict[str, Any]]:
-    """``n`` of the trial's own CPFGrasp QPs (half per object): a CPFGrasp run over the pose
-    hypotheses ``T_hyp[k] (H, 4, 4)`` records every step's particles; a random sample of
-    (step, hypothesis, particle) gives ``B = [R_c; [r]x R_c] E (6 x N_f)``, ``w``, ``S``, the
-    point and frame, and CPFGrasp's own cost. All float64, CPU."""
-
-    ccfg = replace(cfg.cpf_config(), record_history=True)
-    cpf = CPFGrasp(ccfg)
-    gen = torch.Generator().manual_seed(seed)
-    E = friction_cone_edges(cfg.mu, cfg.n_f, dtype=torch.float64)
-    out: list[dict[str, Any]] = []
-    for j, k in enumerate(("poker", "tool")):
-        m = getattr(event, k).to(dtype=torch.float64, device="cpu")
-        T = T_hyp[k].detach().to(torch.float64).cpu()
-        bel = cpf.run(m, T_ee_obj=T, generator=gen, check=False)
-        hist = bel.history
-        want = n // 2 + (n % 2 if j == 1 else 0)
-        H, N = T.shape[0], ccfg.n_particles
-        pick = torch.randperm(len(hist) * H * N, generator=gen)[:want]
-        nrm = m.object.surface_normals.detach().to(torch.float64).cpu()
-        S = m.wrench_cov.detach().to(torch.float64).cpu()
-        w = m.wrench.detach().to(torch.float64).cpu()
-        for f in pick.tolist():
-            s, rem = divmod(f, H * N)
-            h, i = divmod(rem, N)
-            g = int(hist[s]["indices"][h, i])
-            R_c = T[h, :3, :3] @ geo.rotation_from_z(nrm[g])
-            r_e = hist[s]["points_ee"][h, i].to(torch.float64)
-            B = contact_wrench_basis(R_c, r_e) @ E
-            out.append(
-                {
-                    "object": k,
-                    "B": B,
-                    "w": w,
-                    "S": S,
-                    "R": R_c,
-                    "p": r_e,
-                    "E": E,
-                    "cpf_cost": float(hist[s]["costs"][h, i]),
-                }
-            )
-    return out
-
-
-def solve_cvxpy(problems: list[dict[str, Any]], warmup: int = 5) -> dict[str, Any]:
-    """Solve each problem as the authors' code does: a new cvxpy problem per particle,
-    ``min 1/2 (w - B a)^T S^-1 (w - B a), a >= 0``, cvxpy's default solver. Returns the
-    per-solve times (problem construction + solve) and the optima."""
-    try:
-        import cvxpy as cp
-    except ImportError:
-        raise CLIError(
-            "the reference (the authors' per-particle cvxpy solves) needs cvxpy, which is not "
-            "installed: pip install 'scope_torch[bench]' (or run bench with --no-reference)"
-        ) from None
-    import numpy as np
-
-    def one(pr: dict[str, Any]) -> tuple[float, Any, str, str]:
-        B = pr["B"].numpy()
-        w = pr["w"].numpy()
-        Sinv = np.linalg.inv(pr["S"].numpy())
-        t0 = time.perf_counter()
-        a = cp.Variable(B.shape[1])
-        prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(w - B @ a, Sinv)), [a >= 0])
-        prob.solve()
-        dt = time.perf_counter() - t0
-        solver = prob.solver_stats.solver_name if prob.solver_stats else "?"
-        return dt, a.value, prob.status, solver
-
-    for pr in problems[:warmup]:
-        one(pr)
-    times, alphas, status, solvers = [], [], [], set()
-    for pr in problems:
-        dt, a, st, sv = one(pr)
-        times.append(dt)
-        alphas.append(a)
-        status.append(st)
-        solvers.add(sv)
-    return {
-        "times": times,
-        "alphas": alphas,
-        "status": status,
-        "solvers": sorted(solvers),
-        "cvxpy_version": cp.__version__,
-    }
-
-
-def _agreement(problems: list[dict[str, Any]], cvx: dict[str, Any]) -> dict[str, Any]:
-    """Our cost (cone_nnls_from_frame, float64) against cvxpy's optimum, evaluated on the same
-    objective ``(w - B a)^T S^-1 (w - B a)`` (a clipped at 0)."""
-
-    R = torch.stack([p["R"] for p in problems])
-    pp = torch.stack([p["p"] for p in problems])
-    w = torch.stack([p["w"] for p in problems])
-    W = torch.stack([1.0 / torch.diagonal(p["S"]) for p in problems])
-    ours = cone_nnls_from_frame(R, pp, problems[0]["E"], w, W, weight_kind="diagonal").cost
-    rel, ok = [], 0
-    ours_lower = 0
-    worse = 0
-    for i, (pr, a) in enumerate(zip(problems, cvx["alphas"], strict=True)):
-        if a is None:
-            rel.append(float("nan"))
-            continue
-        at = torch.as_tensor(a, dtype=torch.float64).clamp(min=0)
-        r = pr["w"] - pr["B"] @ at
-        c_cvx = float(r @ torch.linalg.solve(pr["S"], r))
-        c_ours = float(ours[i])
-        scale = max(abs(c_ours), abs(c_cvx), 1e-12)
-        d = (c_cvx - c_ours) / scale
-        rel.append(d)
-        ok += abs(d) <= 1e-3
-        ours_lower += d > 1e-6
-        worse += d < -1e-6
-    finite = [abs(x) for x in rel if math.isfinite(x)]
-    cpf = torch.tensor([p["cpf_cost"] for p in problems], dtype=torch.float64)
-    return {
-        "n": len(problems),
-        "within_1e-3": int(ok),
-        "median_abs_rel_diff": statistics.median(finite) if finite else float("nan"),
-        "max_abs_rel_diff": max(finite) if finite else float("nan"),
-        "ours_lower_by_more_than_1e-6": int(ours_lower),
-        "cvxpy_lower_by_more_than_1e-6": int(worse),
-        "cvxpy_not_optimal": sum(s != "optimal" for s in cvx["status"]),
-        "max_rel_diff_vs_cpf_cost": float(((ours - cpf).abs() / cpf.abs().clamp(min=1e-12)).max()),
-    }
-
-
-# ------------------------------------------------------------------------------ SCOPE timing
 class _PartTimer:
     """Times ``scope.cpf.run_many`` and ``scope._pair_losses`` of one Scope instance (instance
     attributes shadow the methods; the class and other instances are untouched)."""
@@ -835,33 +703,14 @@ def _run_bench(
     info["reference_solves_per_trial"] = n_solves
     if reference:
         _log(quiet, f"bench: cvxpy reference, {solves} sampled solves")
-        probs = reference_problems(
+        ref = info["reference"] = run_reference(
             event.to(device="cpu") if dev.type != "cpu" else event,
             cfg,
             {k: v.cpu() for k, v in T_hyp.items()},
             solves,
             seed,
         )
-        cvx = solve_cvxpy(probs)
-        med = statistics.median(cvx["times"])
-        mean = statistics.fmean(cvx["times"])
-        info["reference"] = {
-            "method": "cvxpy, one problem per particle rebuilt and solved in a Python loop: "
-            "min_{a>=0} 1/2 (w - B a)^T S^-1 (w - B a), default solver",
-            "solver": ",".join(cvx["solvers"]),
-            "cvxpy_version": cvx["cvxpy_version"],
-            "sampled_solves": len(probs),
-            "median_solve_s": med,
-            "mean_solve_s": mean,
-            "solves_per_trial": n_solves,
-            "solves_formula": "N_os * N_opp * N_cs * 2 objects * N_clp = "
-            f"{cfg.n_os} * {cfg.n_opp} * {cfg.n_cs} * 2 * {cfg.n_clp}",
-            "trial_s_from_mean": mean * n_solves,
-            "not_counted": "their per-point SDF penetration loop and the rest of their "
-            "Python loop: the reference time is a lower bound",
-            "agreement": _agreement(probs, cvx),
-        }
-        info["reference_trial_s"] = med * n_solves
+        info["reference_trial_s"] = ref["median_solve_s"] * n_solves
         info["speedup"] = info["reference_trial_s"] / info["scope_trial_s"]
         info["speedup_batched"] = info["reference_trial_s"] * info["batched_trials_per_s"]
         info["speedup_float32"] = info["reference_trial_s"] / info["scope_trial_float32_s"]
@@ -1149,16 +998,6 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _nonnegative_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}")
-    return v
-
-
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``bench`` on an argparse ``subparsers``; returns its parser."""
     s = subparsers.add_parser(
@@ -1201,7 +1040,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--touch-rigs",
-        type=_nonnegative_int,
+        type=nonnegative_int,
         default=0,
         help="also time the several-touch episode batched over this many rigs (e.g. 40; "
         "0: off, the default: building 40 rigs takes about a minute)",
