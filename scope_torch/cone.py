@@ -568,12 +568,12 @@ def cone_nnls_gram(
         c0: ``(b,)`` ``w^T W w``.
         E: ``(3, N_f)`` a shared cone (as in :func:`cone_nnls`).
         select_dtype: run the candidate selection (the closed-form kernel) in this dtype,
-            e.g. float32 for float64 problems (~1.6x faster), then evaluate the cost of the
-            selected force in ``X``'s dtype. Rounding ``alpha`` keeps the force on its face, where
-            the cost is stationary, so the cost error is second order (measured: 1e-10 relative on
-            SCOPE's tables against the float64 path); only a
-            near-tie between two candidates can pick the other one, at a cost ~1e-7 relative
-            above the optimum.
+            e.g. float32 for float64 problems (faster: docs/results.md, "Measurements behind
+            the code's choices"), then evaluate the cost of the selected force in ``X``'s
+            dtype. Rounding ``alpha`` keeps the force on its face, where the cost is
+            stationary, so the cost error is second order (measured: 1e-10 relative on SCOPE's
+            tables against the float64 path); only a near-tie between two candidates can pick
+            the other one, at a cost ~1e-7 relative above the optimum.
 
     Returns ``(alpha (N_f, b), force (3, b), cost (b,))``, ``cost = c0 - 2 c^T f + f^T M f``.
     Same closed-form selection as :func:`cone_nnls`, but no
@@ -647,7 +647,8 @@ def cone_nnls(
             or ``"full"``.
         check: validate shapes and values (NaN/inf, positive / SPD weight, cone ordering).
         certify: re-check the KKT conditions of every solution from its residual and re-solve
-            the (rare) failures with :func:`nnls`; ``False`` skips both (~15% faster).
+            the (rare) failures with :func:`nnls`; ``False`` skips both (faster:
+            docs/results.md, "Measurements behind the code's choices").
 
     Returns:
         :class:`ConeNNLSResult` ``(alpha (..., N_f), force (..., 3), cost (...,))``.

@@ -219,13 +219,6 @@ class ContactBelief:
         return (self.weights[..., None] * f[frame]).sum(-2)
 
 
-def shared_cone_edges(mu: float, n_f: int, dtype: torch.dtype, device: Any) -> FrictionCone:
-    """A :class:`~scope_torch.cone.FrictionCone` of ``mu``, ``N_f`` in ``dtype`` on ``device``:
-    the NNLS functions accept it wherever they take edges, and build its constants once. (Kept
-    under its old name; estimators hold their own cone, see ``CPFGrasp.cone``.)"""
-    return FrictionCone(mu, n_f, dtype=dtype, device=device)
-
-
 def measurement_weight(wrench_cov: torch.Tensor) -> torch.Tensor:
     """``Sigma_m^-1``: its diagonal ``(..., 6)`` if Sigma_m is diagonal, else ``(..., 6, 6)``."""
     off = wrench_cov - torch.diag_embed(torch.diagonal(wrench_cov, dim1=-2, dim2=-1))

@@ -138,9 +138,9 @@ def tables_as(tab: dict[str, Any], dtype: torch.dtype, device: Any) -> tuple[tor
 
 
 def gather_rows(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """``table[idx]`` for a table ``(R, ...)`` and any index shape, by ``index_select``: about
-    2x faster than advanced indexing for the filter loop's rows of 3 or 12 (measured; for a
-    1-D table plain indexing is faster)."""
+    """``table[idx]`` for a table ``(R, ...)`` and any index shape, by ``index_select``: faster
+    than advanced indexing for the filter loop's rows of 3 or 12 (for a 1-D table plain indexing
+    is faster; docs/results.md, "Measurements behind the code's choices")."""
     return table.index_select(0, idx.reshape(-1)).reshape(*idx.shape, *table.shape[1:])
 
 
@@ -224,7 +224,8 @@ class MultiSnapper:
         u = torch.round(torch.add(neg_lo, x, alpha=1.0 / self.cell))  # nearest grid node
         u = torch.clamp(u, zero, top)
         # (reductions over a trailing dimension of size 3 are slow in eager torch on the CPU;
-        # the dot products go through matmul instead: measured ~8x faster at this size)
+        # the dot products go through matmul instead: docs/results.md, "Measurements behind the
+        # code's choices")
         flat = (u.to(strides.dtype) @ strides + cstart).long()[..., 0]
         cand = gather_rows(knn, cell_nearest[flat])  # (..., n_obj, N, k) global
         d = (gather_rows(pts, cand) - x[..., None, :]).square() @ ones3

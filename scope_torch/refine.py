@@ -61,8 +61,8 @@ from typing import Any
 import torch
 
 from . import geometry as geo
-from .cone import cone_nnls_from_frame
-from .cpf import ContactBelief, measurement_weight, shared_cone_edges
+from .cone import FrictionCone, cone_nnls_from_frame
+from .cpf import ContactBelief, measurement_weight
 from .grasp import finger_centres, grasp_valid
 from .losses import PAIR_LOSSES, SmoothPairContext, point_clusters
 from .resample import normalize_log_weights
@@ -351,7 +351,7 @@ def _refit(
     w = _batch_view(m.wrench, nb, 2)
     weight = measurement_weight(m.wrench_cov)
     weight = _batch_view(weight, nb, 2)
-    edges = shared_cone_edges(scfg.mu, scfg.n_f, r_e.dtype, r_e.device)
+    edges = FrictionCone(scfg.mu, scfg.n_f, dtype=r_e.dtype, device=r_e.device)
     res = cone_nnls_from_frame(R_c, r_e, edges, w, weight, check=False, certify=False)
     log_w = normalize_log_weights(scfg.spread * res.cost / scfg.qp_scale)
     f_e = (R_c @ res.force[..., None])[..., 0]
