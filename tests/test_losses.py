@@ -245,3 +245,27 @@ def test_joint_contact_with_both_normals_fits_the_truth_at_edges():
     assert n >= 2
     with pytest.raises(ValueError, match="normals must be 'tool' or 'both'"):
         contact_model.joint_contact(*args, normals="poker")
+
+
+def test_a_prepared_joint_contact_model_scores_like_the_function_and_checks_dtype():
+    """contact_model.JointContact, built once per event and called on many hypotheses, gives
+    what joint_contact gives (the same operations on the same values: equal), for the table
+    and the pairwise form, and refuses hypotheses in another dtype than it was built for."""
+    from scope_torch import sim
+
+    ev = sim.sample_dual_arm_event(seed=0)
+    tr = ev.truth
+    steps = torch.tensor([[0.0, 0, 0], [0.004, -0.002, 0.03], [-0.003, 0.001, -0.05]])
+    moved = geo.se2_to_matrix(steps.double())
+    Tp, Tt = moved @ tr.T_ee_obj["poker"], moved.flip(0) @ tr.T_ee_obj["tool"]
+    args = (0.4, 8, 1e-3, 0.3, (0.05, 0.002), "both")
+    model = contact_model.JointContact(ev, *args)
+    for pairwise in (False, True):
+        want = contact_model.joint_contact(ev, Tp, Tt, *args[:5], pairwise, args[5])
+        got = model(Tp, Tt, pairwise=pairwise)
+        assert set(got) == set(want)
+        for k in want:
+            assert torch.equal(got[k], want[k]), k
+    assert model(Tp, Tt)["L_J"].shape == (3, 3)
+    with pytest.raises(ValueError, match=r"T_poker must be torch.float64"):
+        model(Tp.float(), Tt.float())
