@@ -512,7 +512,8 @@ class Scope:
         event: ContactEvent,
         seed: int | None = None,
         generator: torch.Generator | None = None,
-        init: ScopeResult | dict[str, torch.Tensor] | None = None,
+        init: ScopeResult | None = None,
+        particles: dict[str, torch.Tensor] | None = None,
     ) -> ScopeResult:
         """Estimate both in-hand poses and the contact from one event (one touch).
 
@@ -523,12 +524,26 @@ class Scope:
             init: a previous :class:`ScopeResult` to continue from (memory over touches: its
                 resampled ``particles`` start this run, and every pose pair is scored on all
                 of ``init.events`` plus ``event``, the in-hand poses shared, each touch with its
-                own contact), or a dict {"poker": (..., N_opp, 3), "tool": ...} of xzt particles
-                (no memory), instead of drawing the particles from the prior box.
+                own contact).
+            particles: starting particles without memory, {"poker": (..., N_opp, 3), "tool":
+                ...} in-hand xzt, instead of drawing them from the prior box (not with
+                ``init``).
         """
         if not isinstance(event, ContactEvent):
             raise TypeError(f"event must be a ContactEvent, got {type(event).__name__}")
-        touches, particles = [event], init
+        if init is not None and not isinstance(init, ScopeResult):
+            raise TypeError(
+                f"init must be a previous ScopeResult (memory), got {type(init).__name__}; "
+                "starting particles go in particles="
+            )
+        if init is not None and particles is not None:
+            raise ValueError("give init (a previous result) or particles, not both")
+        if particles is not None and not isinstance(particles, dict):
+            raise TypeError(
+                "particles must be a dict {'poker': (..., N_opp, 3), 'tool': ...}, got "
+                f"{type(particles).__name__}"
+            )
+        touches = [event]
         if isinstance(init, ScopeResult):
             touches, particles = [*(init.events or []), event], init.particles
             memory = bool(init.events) and self.config.soft_touch != "refuse"
@@ -674,11 +689,12 @@ class Scope:
         events: ContactEvent | list[ContactEvent],
         seed: int | None = None,
         generator: torch.Generator | None = None,
-        init: ScopeResult | dict[str, torch.Tensor] | None = None,
+        init: ScopeResult | None = None,
+        particles: dict[str, torch.Tensor] | None = None,
     ) -> ScopeResult:
         """Many trials in one call: a batched event (leading dimension B) or a list of events
-        (stacked). Every tensor of the result has the leading dimension B. ``init`` as in
-        :meth:`run` (a batched previous result continues with memory)."""
+        (stacked). Every tensor of the result has the leading dimension B. ``init`` and
+        ``particles`` as in :meth:`run` (a batched previous result continues with memory)."""
         from .events import stack_events
 
         if isinstance(events, list):
@@ -687,7 +703,7 @@ class Scope:
             raise ValueError(
                 f"run_batch needs events with one batch dimension, got {tuple(events.batch_shape)}"
             )
-        return self.run(events, seed=seed, generator=generator, init=init)
+        return self.run(events, seed=seed, generator=generator, init=init, particles=particles)
 
     # ------------------------------------------------------------------ internals
     def _check_event(self, event: ContactEvent, name: str = "event", soft_ok: bool = False) -> None:
@@ -914,14 +930,15 @@ class Scope:
         }
         if init is None:
             xzt = {k: self._sample_init(k, event, gen, dtype) for k in OBJECTS}
-        else:
-            parts = init.particles if isinstance(init, ScopeResult) else init
+        else:  # starting particles: given, or the previous result's (memory)
             xzt = {}
             for k in OBJECTS:
-                v = torch.as_tensor(parts[k]).to(dtype)
+                if k not in init:
+                    raise ValueError(f"particles needs the key {k!r} (both objects' particles)")
+                v = torch.as_tensor(init[k]).to(dtype)
                 if tuple(v.shape) != (*B, c.n_opp, 3):
                     raise ValueError(
-                        f"init[{k!r}] must have shape {(*B, c.n_opp, 3)}, got {tuple(v.shape)}"
+                        f"particles[{k!r}] must have shape {(*B, c.n_opp, 3)}, got {tuple(v.shape)}"
                     )
                 xzt[k] = v.clone()
         pen_pts = self._penetration_points(event.poker.object, dtype)  # refinement's

@@ -140,15 +140,19 @@ def test_init_from_previous_particles(event):
     cfg = ScopeConfig(**FAST, rejuvenate=0)
     first = Scope(cfg).run(event, seed=0)
     half = torch.tensor(cfg.pose_noise, dtype=D)
-    for init in (first.particles, first):
-        second = Scope(cfg).run(event, seed=1, init=init)
-        assert len(second.events) == (1 if init is first.particles else 2)
+    for kw in ({"particles": first.particles}, {"init": first}):
+        second = Scope(cfg).run(event, seed=1, **kw)
+        assert len(second.events) == (1 if "particles" in kw else 2)
         for k in ("poker", "tool"):
             kept = second.history[0][f"xzt_{k}"]  # (n_opp, 3)
             gap = (kept[:, None, :] - first.particles[k][None, :, :]).abs()  # (kept, init, 3)
             assert bool((gap <= half + 1e-12).all(-1).any(-1).all()), k
-    with pytest.raises(ValueError, match="init"):
-        Scope(cfg).run(event, init={"poker": torch.zeros(3, 3), "tool": torch.zeros(3, 3)})
+    with pytest.raises(ValueError, match=r"particles\['poker'\] must have shape"):
+        Scope(cfg).run(event, particles={"poker": torch.zeros(3, 3), "tool": torch.zeros(3, 3)})
+    with pytest.raises(TypeError, match="init must be a previous ScopeResult"):
+        Scope(cfg).run(event, init=first.particles)
+    with pytest.raises(ValueError, match="not both"):
+        Scope(cfg).run(event, init=first, particles=first.particles)
 
 
 def test_smooth_loss_gradients_wrt_pose_parameters(event):
