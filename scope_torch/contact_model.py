@@ -152,6 +152,21 @@ class JointContact:
             if model_sigma is not None:
                 cov = model_error_cov(m.wrench, cov, *model_sigma)
             self.arms[k] = (m.wrench, measurement_weight(cov))  # W: (..., 6) or (..., 6, 6)
+        # the fused kernel (scope_torch.fast): CPU, diagonal weights, no autograd
+        self._fused = (
+            event.poker.wrench.device.type == "cpu"
+            and dt in (torch.float32, torch.float64)
+            and all(W.dim() == w.dim() for w, W in self.arms.values())
+            and hasattr(self.tool, "grid_args")
+        )
+        if self._fused:
+            cl = self.clusters
+            self._cl = (
+                cl.centres.to(dt).contiguous(),
+                cl.radii.to(dt).contiguous(),
+                cl.members.contiguous(),
+                cl.mask.sum(1).contiguous(),
+            )
 
     def __call__(
         self, T_poker: torch.Tensor, T_tool: torch.Tensor, pairwise: bool = False
@@ -178,6 +193,12 @@ class JointContact:
             Tt = T_tool[..., None, :, :, :]
             T_et = self.T_pe_inv[..., None, :, :] @ T_wt[..., None, :, :, :]  # (*B, 1, Nt, 4, 4)
         pair = (1,) if pairwise else (1, 1)
+        if (
+            self._fused
+            and fast.enabled()
+            and not (torch.is_grad_enabled() and (T_poker.requires_grad or T_tool.requires_grad))
+        ):
+            return self._kernel(T_rel, Tt, T_et, pair)
         pts, tool = self.pts, self.tool
         with torch.no_grad():
             gap, i = tool.min_sdf(T_rel, pts, self.clusters)
@@ -220,3 +241,53 @@ class JointContact:
         for k in ("qp_tool", "qp_poker"):
             out[k] = torch.where(use_poker, out[k][1], out[k][0])
         return out
+
+    def _kernel(
+        self, T_rel: torch.Tensor, Tt: torch.Tensor, T_et: torch.Tensor, pair: tuple
+    ) -> dict[str, torch.Tensor]:
+        """The same model in one fused kernel call (``joint_contact_pairs``): the eager
+        path's operations per placement, in C++ (agreement tested to ~1e-12)."""
+        b, dt = self.b, self.dtype
+        batch = torch.broadcast_shapes(T_rel.shape[:-2], Tt.shape[:-2], T_et.shape[:-2])
+        S = math.prod(batch)
+
+        def rows(x: torch.Tensor, tail: tuple) -> torch.Tensor:
+            return x.detach().expand(*batch, *tail).reshape(S, math.prod(tail)).contiguous()
+
+        arm = []
+        for k in ("qp_tool", "qp_poker"):
+            w, W = self.arms[k]
+            lead = w.shape[:b]
+            arm += [
+                rows(w.reshape(*lead, *pair, 6), (6,)),
+                rows(W.reshape(*W.shape[:b], *pair, 6).to(dt), (6,)),
+            ]
+        K = self.cone.consts(dt)
+        ts = self.tangency_sigma
+        out = fast.call(
+            "joint_contact_pairs",
+            rows(T_rel, (4, 4)),
+            rows(Tt, (4, 4)),
+            rows(T_et, (4, 4)),
+            *arm,
+            self.pts.contiguous(),
+            self.n_po.contiguous(),
+            *self._cl,
+            self.tool.sdf_lipschitz,
+            *self.tool.grid_args(dt),
+            K["E"].contiguous(),
+            K["nrm"].contiguous(),
+            float(self.gap_sigma),
+            0.0 if ts is None else 1.0 / float(ts) ** 2,
+            self.both,
+        ).reshape(*batch, 6)
+        res = {
+            "L_J": out[..., 0],
+            "gap": out[..., 1],
+            "tangency": out[..., 2],
+            "qp_tool": out[..., 3],
+            "qp_poker": out[..., 4],
+        }
+        if self.both:
+            res["normal_from_poker"] = out[..., 5] > 0
+        return res

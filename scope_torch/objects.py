@@ -607,7 +607,6 @@ class ObjectModel:
         ):
             if not bool(torch.isfinite(T).all()):
                 raise ValueError("min_sdf() got NaN or infinite placements")
-            lo, hi, _, top, _ = self._consts(T.dtype)
             batch = T.shape[:-2]
             dt = T.dtype
             if clusters is None:
@@ -624,12 +623,7 @@ class ObjectModel:
                 "min_sdf",
                 T.reshape(-1, 4, 4).contiguous(),
                 points.to(dt).contiguous(),
-                self._grid_flat,
-                lo.contiguous(),
-                hi.contiguous(),
-                top.contiguous(),
-                list(self._strides),
-                1.0 / self.resolution,
+                *self.grid_args(dt),
                 *cl,
                 self.sdf_lipschitz,
             )
@@ -638,6 +632,19 @@ class ObjectModel:
 
         d, _ = self.sdf(transform_points(T, points.to(T.dtype)), compute_grad=False)
         return d.min(-1)
+
+    def grid_args(self, dt: torch.dtype) -> tuple:
+        """The SDF grid as the fused kernels of :mod:`scope_torch.fast` read it: ``(values
+        (float32, flat), lo, hi, top (3,) in dt, strides, 1 / resolution)``."""
+        lo, hi, _, top, _ = self._consts(dt)
+        return (
+            self._grid_flat,
+            lo.contiguous(),
+            hi.contiguous(),
+            top.contiguous(),
+            list(self._strides),
+            1.0 / self.resolution,
+        )
 
     @property
     def sdf_lipschitz(self) -> float:

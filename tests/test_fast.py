@@ -946,3 +946,39 @@ def test_a_build_says_so_on_stderr_and_a_cached_load_does_not(monkeypatch, tmp_p
     (d / f"{d.name}.so").write_bytes(b"")  # as if the build had finished
     assert fast._build() == "module"
     assert capsys.readouterr().err == "" and fast._state["cached"] is True
+
+
+def test_fused_joint_contact_matches_the_eager_model():
+    """contact_model.JointContact's fused kernel (joint_contact_pairs) against the eager path
+    (fast path off: every SDF lookup and cone fit in torch) on a simulated touch, pose pairs in
+    contact and 1-3 cm apart, both normal models, with and without the tangency term, table and
+    pairwise: the same deepest point (gap exact to rounding), and the cone fits agree as the
+    fused cone fit does (~1e-13 relative, test_cone_fit_*), so L_J within 1e-11 relative. The
+    poker-or-tool normal choice may differ at a near-tie, where L_J agrees either way."""
+    from scope_torch import contact_model
+
+    ev = sim.sample_dual_arm_event(tool="wrench", poker="poker", seed=3)
+    tr = ev.truth.T_ee_obj
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(9, 3, generator=g, dtype=D) * torch.tensor([0.01, 0.01, 0.05], dtype=D)
+    x[0] = 0.0  # the true pair
+    Tp = geo.se2_to_matrix(x) @ tr["poker"]
+    Tt = geo.se2_to_matrix(x.flip(0)) @ tr["tool"]
+    n_fused = 0
+    for normals in ("tool", "both"):
+        for ts in (0.3, None):
+            m = contact_model.JointContact(ev, 0.4, 8, 1e-3, ts, (0.05, 0.002), normals)
+            assert m._fused
+            for pairwise in (False, True):
+                with torch.no_grad():
+                    got = m(Tp, Tt, pairwise=pairwise)
+                    with fast.use_fast(False):
+                        want = m(Tp, Tt, pairwise=pairwise)
+                assert set(got) == set(want)
+                for k in ("L_J", "gap", "tangency", "qp_tool", "qp_poker"):
+                    torch.testing.assert_close(got[k], want[k], rtol=1e-11, atol=1e-12)
+                if normals == "both":  # a choice between two explanations: L_J agrees above
+                    assert got["normal_from_poker"].dtype == torch.bool
+                    assert got["normal_from_poker"].shape == want["normal_from_poker"].shape
+                n_fused += 1
+    assert n_fused == 8

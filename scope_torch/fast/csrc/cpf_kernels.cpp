@@ -709,6 +709,205 @@ std::vector<torch::Tensor> min_sdf(torch::Tensor T_rel, torch::Tensor pts, torch
   return {val, arg};
 }
 
+
+// Value and gradient of the trilinear SDF at p (ObjectModel._interpolate with its gradient):
+// the same lerps, and outside the grid box the distance term and its gradient.
+template <typename T>
+T grid_value_grad(const Grid<T>& g, const T* p, T* grad) {
+  T q[3], t[3], diff[3];
+  int64_t base = 0;
+  T out2 = 0;
+  for (int a = 0; a < 3; ++a) {
+    q[a] = std::min(std::max(p[a], g.lo[a]), g.hi[a]);
+    const T u = (q[a] - g.lo[a]) * g.inv_h;
+    const T i0 = std::min(std::max(std::floor(u), T(0)), g.top[a]);
+    t[a] = u - i0;
+    base += int64_t(i0) * g.strides[a];
+    diff[a] = p[a] - q[a];
+    out2 += diff[a] * diff[a];
+  }
+  T c[2][2][2];
+  for (int a = 0; a < 2; ++a)
+    for (int b = 0; b < 2; ++b)
+      for (int k = 0; k < 2; ++k)
+        c[a][b][k] = T(g.values[base + a * g.strides[0] + b * g.strides[1] + k * g.strides[2]]);
+  T cz[2][2], cyz[2];
+  for (int a = 0; a < 2; ++a)
+    for (int b = 0; b < 2; ++b) cz[a][b] = lerp(c[a][b][0], c[a][b][1], t[2]);
+  for (int a = 0; a < 2; ++a) cyz[a] = lerp(cz[a][0], cz[a][1], t[1]);
+  T d = lerp(cyz[0], cyz[1], t[0]);
+  T dz1[2], dyv[2];
+  for (int a = 0; a < 2; ++a) {
+    dz1[a] = lerp(c[a][0][1] - c[a][0][0], c[a][1][1] - c[a][1][0], t[1]);
+    dyv[a] = cz[a][1] - cz[a][0];
+  }
+  grad[0] = (cyz[1] - cyz[0]) * g.inv_h;
+  grad[1] = lerp(dyv[0], dyv[1], t[0]) * g.inv_h;
+  grad[2] = lerp(dz1[0], dz1[1], t[0]) * g.inv_h;
+  if (out2 > 0) {
+    const T dist = std::sqrt(out2);
+    d = d + dist;
+    for (int a = 0; a < 3; ++a)
+      if (diff[a] != 0) grad[a] = diff[a] / dist;
+  }
+  return d;
+}
+
+// geometry.rotation_from_z (Duff et al. 2017): row-major R whose third column is n / |n|.
+template <typename T>
+void rotation_from_z(const T* n_in, T* R) {
+  const T norm = std::sqrt(n_in[0] * n_in[0] + n_in[1] * n_in[1] + n_in[2] * n_in[2]);
+  const T nx = n_in[0] / norm, ny = n_in[1] / norm, nz = n_in[2] / norm;
+  const T sign = nz >= 0 ? T(1) : T(-1);
+  const T a = T(-1) / (sign + nz);
+  const T b = nx * ny * a;
+  R[0] = T(1) + sign * nx * nx * a;  R[1] = b;                    R[2] = nx;
+  R[3] = sign * b;                   R[4] = sign + ny * ny * a;   R[5] = ny;
+  R[6] = -sign * nx;                 R[7] = -ny;                  R[8] = nz;
+}
+
+// Row-major 3x3 product C = A B, A the rotation block of a row-major 4x4.
+template <typename T>
+void rot_mul(const T* A4, const T* B, T* C) {
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j)
+      C[3 * i + j] = (A4[4 * i] * B[j] + A4[4 * i + 1] * B[3 + j]) + A4[4 * i + 2] * B[6 + j];
+}
+
+// The joint contact model (contact_model.JointContact) of S placements in one pass: for each,
+// T_rel (poker -> tool frame), A_t (tool frame -> tool E), A_p (tool frame -> poker E), both
+// arms' wrenches and diagonal weights. The poker's deepest point (min_sdf's search), its
+// projection onto the tool's surface, the tangency of the normals, the two friction-cone fits
+// (and with `both` the poker-normal explanation, the better one kept). Out (S, 6): L_J, gap,
+// tangency, qp_tool, qp_poker, normal_from_poker (0/1).
+torch::Tensor joint_contact_pairs(
+    torch::Tensor T_rel, torch::Tensor A_t, torch::Tensor A_p, torch::Tensor w_t,
+    torch::Tensor W_t, torch::Tensor w_p, torch::Tensor W_p, torch::Tensor pts, torch::Tensor nrm,
+    torch::Tensor centres, torch::Tensor radii, torch::Tensor members, torch::Tensor counts,
+    double lip, torch::Tensor grid, torch::Tensor glo, torch::Tensor ghi, torch::Tensor gtop,
+    std::vector<int64_t> strides, double inv_h, torch::Tensor E, torch::Tensor cnrm,
+    double gap_sigma, double inv_tan2, bool both) {
+  const auto ft = T_rel.scalar_type();
+  const int64_t S = T_rel.size(0), M = pts.size(0), C = centres.size(0);
+  for (auto [t, nm] : {std::pair{T_rel, "T_rel"}, {A_t, "A_t"}, {A_p, "A_p"}})
+    need(t, nm, ft), need_rows(t, nm, S, 16);
+  for (auto [t, nm] : {std::pair{w_t, "w_t"}, {W_t, "W_t"}, {w_p, "w_p"}, {W_p, "W_p"}})
+    need(t, nm, ft), need_rows(t, nm, S, 6);
+  need(pts, "pts", ft);
+  need(nrm, "nrm", ft);
+  need_rows(pts, "pts", M, 3);
+  need_rows(nrm, "nrm", M, 3);
+  TORCH_CHECK(M > 0 && C > 0, "scope_torch.fast: joint_contact_pairs needs points and clusters");
+  need_grid(grid, glo, ghi, gtop, strides, ft);
+  need_clusters(centres, radii, members, counts, M, ft);
+  need(E, "E", ft);
+  need(cnrm, "cone normals", ft);
+  TORCH_CHECK(E.dim() == 2 && E.size(1) >= 3 && E.size(1) <= 16, "scope_torch.fast: bad cone");
+  const int64_t P = members.size(1);
+  torch::Tensor out = torch::empty({S, 6}, T_rel.options());
+  AT_DISPATCH_FLOATING_TYPES(ft, "joint_contact_pairs", [&] {
+    using T = scalar_t;
+    const Grid<T> g = make_grid<T>(grid, glo, ghi, gtop, strides, inv_h);
+    const Cone<T> K{int(E.size(1)), E.data_ptr<T>(), cnrm.data_ptr<T>()};
+    const T* Tr = T_rel.data_ptr<T>();
+    const T* At = A_t.data_ptr<T>();
+    const T* Ap = A_p.data_ptr<T>();
+    const T *wt = w_t.data_ptr<T>(), *Wt = W_t.data_ptr<T>();
+    const T *wp = w_p.data_ptr<T>(), *Wp = W_p.data_ptr<T>();
+    const T* X = pts.data_ptr<T>();
+    const T* N = nrm.data_ptr<T>();
+    const T* cen = centres.data_ptr<T>();
+    const T* rad = radii.data_ptr<T>();
+    const int64_t* mem = members.data_ptr<int64_t>();
+    const int64_t* cnt = counts.data_ptr<int64_t>();
+    T* o = out.data_ptr<T>();
+    const T gs = T(gap_sigma), it2 = T(inv_tan2);
+    at::parallel_for(0, S, 4, [&](int64_t s0, int64_t s1) {
+      std::vector<std::pair<T, int64_t>> order(C);
+      for (int64_t s = s0; s < s1; ++s) {
+        const T* Mt = Tr + 16 * s;
+        // the deepest (or nearest) poker point: min_sdf's ordered cluster search
+        T best = std::numeric_limits<T>::infinity();
+        int64_t bi = 0;
+        for (int64_t c = 0; c < C; ++c) {
+          const T* x = cen + 3 * c;
+          T y[3];
+          T room = std::numeric_limits<T>::infinity();
+          for (int a = 0; a < 3; ++a) {
+            y[a] = apply_row(Mt, x, a);
+            room = std::min(room, std::min(y[a] - g.lo[a], g.hi[a] - y[a]));
+          }
+          const T L = room >= rad[c] ? T(lip) : T(lip) + T(1);
+          order[c] = {g(y) - L * rad[c] - T(1e-12), c};
+        }
+        std::sort(order.begin(), order.end());
+        for (int64_t k = 0; k < C; ++k) {
+          if (order[k].first > best) break;
+          const int64_t c = order[k].second;
+          for (int64_t m = 0; m < cnt[c]; ++m) {
+            const int64_t i = mem[c * P + m];
+            T q[3];
+            for (int a = 0; a < 3; ++a) q[a] = apply_row(Mt, X + 3 * i, a);
+            const T d = g(q);
+            if (d < best || (d == best && i < bi)) {
+              best = d;
+              bi = i;
+            }
+          }
+        }
+        // its projection onto the tool's surface, the normals
+        T q[3], gr[3], n[3], cp[3], np[3];
+        for (int a = 0; a < 3; ++a) q[a] = apply_row(Mt, X + 3 * bi, a);
+        const T d = grid_value_grad(g, q, gr);
+        const T gn = std::max(std::sqrt(gr[0] * gr[0] + gr[1] * gr[1] + gr[2] * gr[2]), T(1e-12));
+        for (int a = 0; a < 3; ++a) {
+          n[a] = gr[a] / gn;
+          cp[a] = q[a] - d * n[a];
+          const T* v = N + 3 * bi;
+          np[a] = (Mt[4 * a] * v[0] + Mt[4 * a + 1] * v[1]) + Mt[4 * a + 2] * v[2];
+        }
+        T tan = 0;
+        for (int a = 0; a < 3; ++a) tan += (n[a] + np[a]) * (n[a] + np[a]);
+        const T* At4 = At + 16 * s;
+        const T* Ap4 = Ap + 16 * s;
+        T rt[3], rp[3];
+        for (int a = 0; a < 3; ++a) {
+          rt[a] = apply_row(At4, cp, a);
+          rp[a] = apply_row(Ap4, cp, a);
+        }
+        auto fits = [&](const T* nz, T& qt, T& qp) {
+          T Rz[9], Rc[9], mz[3] = {-nz[0], -nz[1], -nz[2]}, f[3];
+          rotation_from_z(nz, Rz);
+          rot_mul(At4, Rz, Rc);
+          qt = cone_fit(Rc, rt, wt + 6 * s, Wt + 6 * s, K, f);
+          rotation_from_z(mz, Rz);
+          rot_mul(Ap4, Rz, Rc);
+          qp = cone_fit(Rc, rp, wp + 6 * s, Wp + 6 * s, K, f);
+        };
+        T qt, qp;
+        fits(n, qt, qp);
+        const T g2 = (best / gs) * (best / gs);
+        T L = (qt + qp) + g2;
+        L = L + tan * it2;
+        T from_poker = 0;
+        if (both) {
+          const T pn = std::max(std::sqrt(np[0] * np[0] + np[1] * np[1] + np[2] * np[2]), T(1e-12));
+          T n2[3] = {-np[0] / pn, -np[1] / pn, -np[2] / pn};
+          T qt2, qp2;
+          fits(n2, qt2, qp2);
+          const T L2 = (qt2 + qp2) + g2;
+          if (L2 < L) {
+            L = L2, qt = qt2, qp = qp2, from_poker = 1;
+          }
+        }
+        T* os = o + 6 * s;
+        os[0] = L, os[1] = best, os[2] = tan, os[3] = qt, os[4] = qp, os[5] = from_poker;
+      }
+    });
+  });
+  return out;
+}
+
 }  // namespace
 
 void register_ik_kernels(pybind11::module_& m);  // ik_kernels.cpp
@@ -718,6 +917,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("cost_table", &cost_table, "QP cost of every region sample under every hypothesis");
   m.def("area_below", &area_below, "penetrated area per placement (clustered SDF queries)");
   m.def("min_sdf", &min_sdf, "smallest SDF value over placed points, per placement");
+  m.def("joint_contact_pairs", &joint_contact_pairs, "the joint contact model per placement");
   m.def("cone_fit_frames", &cone_fit_frames, "friction-cone fit from contact frames");
   register_ik_kernels(m);
 }
