@@ -46,7 +46,16 @@ def grasp_valid(
     """
     c = finger_centres(width, T_ee_obj.dtype, T_ee_obj.device)  # (w..., 2, 3)
     c_obj = geo.transform_points(geo.invert(T_ee_obj), c)
-    d, _ = obj.sdf(c_obj, compute_grad=False)
+    if hasattr(obj, "min_sdf") and c_obj.dtype in (torch.float32, torch.float64):
+        # one fused lookup per pad (scope_torch.fast where available): the pad centres as
+        # placements of the origin, so the kernel reads exactly the points c_obj
+        T = torch.zeros(*c_obj.shape[:-1], 4, 4, dtype=c_obj.dtype, device=c_obj.device)
+        T[..., :3, 3] = c_obj.detach()
+        origin = torch.zeros(1, 3, dtype=c_obj.dtype, device=c_obj.device)
+        with torch.no_grad():
+            d, _ = obj.min_sdf(T, origin)
+    else:
+        d, _ = obj.sdf(c_obj, compute_grad=False)
     return (d.abs() <= tol).all(-1)
 
 
