@@ -1066,9 +1066,8 @@ class Scope:
             use = (search_w > 0).sum(nb) >= c.search.min_hits  # (*B,)
         if use is not None and bool(use.any()):
             t_s = time.perf_counter()
-            found, chains = self._search(
-                ev, event, miss, search_w, nominal, pen_set, final_xzt, gen
-            )
+            score = self._objective(ev, event, miss, search_w, nominal, pen_set)
+            found, chains = self._search(score, event, nominal, final_xzt, gen)
             search_info = {
                 "start_score": found.start_score,
                 "score": found.score,
@@ -1271,19 +1270,15 @@ class Scope:
 
     def _search(
         self,
-        ev: ContactEvent,
+        score: Callable[..., torch.Tensor],
         event0: ContactEvent,
-        miss: torch.Tensor,
-        hit_w: torch.Tensor,
         nominal: dict[str, torch.Tensor],
-        pen_set: PointClusters | None,
         start: dict[str, torch.Tensor],
         gen: torch.Generator,
     ) -> Any:
-        """The several-touch pose search (:mod:`scope_torch.pose_search`) from the kept pairs,
-        on :meth:`_objective`'s score."""
+        """The several-touch pose search (:mod:`scope_torch.pose_search`) from the kept pairs
+        ``start``, on :meth:`_objective`'s ``score``."""
         c, s = self.config, self.config.search
-        score = self._objective(ev, event0, miss, hit_w, nominal, pen_set)
         dtype = nominal["poker"].dtype
         dev = nominal["poker"].device
         box = {k: torch.tensor(c.init_box[k], dtype=dtype, device=dev) for k in OBJECTS}

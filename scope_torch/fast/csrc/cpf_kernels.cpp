@@ -629,6 +629,48 @@ torch::Tensor area_below(torch::Tensor T_rel, torch::Tensor pts, torch::Tensor w
   return out;
 }
 
+// The smallest SDF value over the points X (M, 3) placed by Mt and the lowest index attaining
+// it. With clusters (C > 0) they are visited in the order of their lower bound sdf(centre) -
+// L r and the search stops at the first bound above the best value found (`order`: C slots).
+template <typename T>
+void deepest_point(const Grid<T>& g, const T* Mt, const T* X, int64_t M, const T* cen,
+                   const T* rad, const int64_t* mem, const int64_t* cnt, int64_t C, int64_t P,
+                   T lip, std::vector<std::pair<T, int64_t>>& order, T& best, int64_t& bi) {
+  best = std::numeric_limits<T>::infinity();
+  bi = 0;
+  auto visit = [&](int64_t i) {
+    const T* xp = X + 3 * i;
+    T q[3];
+    for (int a = 0; a < 3; ++a) q[a] = apply_row(Mt, xp, a);
+    const T d = g(q);
+    if (d < best || (d == best && i < bi)) {
+      best = d;
+      bi = i;
+    }
+  };
+  if (C == 0) {
+    for (int64_t i = 0; i < M; ++i) visit(i);
+    return;
+  }
+  for (int64_t c = 0; c < C; ++c) {
+    const T* x = cen + 3 * c;
+    T y[3];
+    T room = std::numeric_limits<T>::infinity();
+    for (int a = 0; a < 3; ++a) {
+      y[a] = apply_row(Mt, x, a);
+      room = std::min(room, std::min(y[a] - g.lo[a], g.hi[a] - y[a]));
+    }
+    const T L = room >= rad[c] ? lip : lip + T(1);
+    order[c] = {g(y) - L * rad[c] - T(1e-12), c};
+  }
+  std::sort(order.begin(), order.end());
+  for (int64_t k = 0; k < C; ++k) {
+    if (order[k].first > best) break;
+    const int64_t c = order[k].second;
+    for (int64_t m = 0; m < cnt[c]; ++m) visit(mem[c * P + m]);
+  }
+}
+
 // For every placement T (S, 4, 4): the smallest SDF value over the points (M, 3) it places in
 // the object's frame, and the index of the point (ObjectModel.min_sdf). With clusters of the
 // points (centres, radii, members, counts; C > 0), the clusters are visited in the order of
@@ -666,41 +708,9 @@ std::vector<torch::Tensor> min_sdf(torch::Tensor T_rel, torch::Tensor pts, torch
     at::parallel_for(0, S, 4, [&](int64_t s0, int64_t s1) {
       std::vector<std::pair<T, int64_t>> order(C);
       for (int64_t s = s0; s < s1; ++s) {
-        const T* Mt = Tr + 16 * s;
-        T best = std::numeric_limits<T>::infinity();
-        int64_t bi = 0;
-        auto visit = [&](int64_t i) {
-          const T* xp = X + 3 * i;
-          T q[3];
-          for (int a = 0; a < 3; ++a)
-            q[a] = apply_row(Mt, xp, a);
-          const T d = g(q);
-          if (d < best || (d == best && i < bi)) {
-            best = d;
-            bi = i;
-          }
-        };
-        if (C == 0) {
-          for (int64_t i = 0; i < M; ++i) visit(i);
-        } else {
-          for (int64_t c = 0; c < C; ++c) {
-            const T* x = cen + 3 * c;
-            T y[3];
-            T room = std::numeric_limits<T>::infinity();
-            for (int a = 0; a < 3; ++a) {
-              y[a] = apply_row(Mt, x, a);
-              room = std::min(room, std::min(y[a] - g.lo[a], g.hi[a] - y[a]));
-            }
-            const T L = room >= rad[c] ? T(lip) : T(lip) + T(1);
-            order[c] = {g(y) - L * rad[c] - T(1e-12), c};
-          }
-          std::sort(order.begin(), order.end());
-          for (int64_t k = 0; k < C; ++k) {
-            if (order[k].first > best) break;
-            const int64_t c = order[k].second;
-            for (int64_t m = 0; m < cnt[c]; ++m) visit(mem[c * P + m]);
-          }
-        }
+        T best;
+        int64_t bi;
+        deepest_point(g, Tr + 16 * s, X, M, cen, rad, mem, cnt, C, P, T(lip), order, best, bi);
         vo[s] = best;
         ao[s] = bi;
       }
@@ -827,34 +837,9 @@ torch::Tensor joint_contact_pairs(
       for (int64_t s = s0; s < s1; ++s) {
         const T* Mt = Tr + 16 * s;
         // the deepest (or nearest) poker point: min_sdf's ordered cluster search
-        T best = std::numeric_limits<T>::infinity();
-        int64_t bi = 0;
-        for (int64_t c = 0; c < C; ++c) {
-          const T* x = cen + 3 * c;
-          T y[3];
-          T room = std::numeric_limits<T>::infinity();
-          for (int a = 0; a < 3; ++a) {
-            y[a] = apply_row(Mt, x, a);
-            room = std::min(room, std::min(y[a] - g.lo[a], g.hi[a] - y[a]));
-          }
-          const T L = room >= rad[c] ? T(lip) : T(lip) + T(1);
-          order[c] = {g(y) - L * rad[c] - T(1e-12), c};
-        }
-        std::sort(order.begin(), order.end());
-        for (int64_t k = 0; k < C; ++k) {
-          if (order[k].first > best) break;
-          const int64_t c = order[k].second;
-          for (int64_t m = 0; m < cnt[c]; ++m) {
-            const int64_t i = mem[c * P + m];
-            T q[3];
-            for (int a = 0; a < 3; ++a) q[a] = apply_row(Mt, X + 3 * i, a);
-            const T d = g(q);
-            if (d < best || (d == best && i < bi)) {
-              best = d;
-              bi = i;
-            }
-          }
-        }
+        T best;
+        int64_t bi;
+        deepest_point(g, Mt, X, M, cen, rad, mem, cnt, C, P, T(lip), order, best, bi);
         // its projection onto the tool's surface, the normals
         T q[3], gr[3], n[3], cp[3], np[3];
         for (int a = 0; a < 3; ++a) q[a] = apply_row(Mt, X + 3 * bi, a);
