@@ -624,8 +624,8 @@ def posterior_spread(result: Any) -> dict[str, torch.Tensor]:
         out[k] = torch.cat((sd_xz, sd_t[..., None]), -1)
     post = getattr(result, "posterior", None)
     if post is not None:
-        u = post["used"].to(torch.bool)[..., None]
-        out = {k: torch.where(u, post[f"sd_{k}"].to(v), v) for k, v in out.items()}
+        u = post.used.to(torch.bool)[..., None]
+        out = {k: torch.where(u, post.sd[k].to(v), v) for k, v in out.items()}
     return out
 
 
@@ -639,7 +639,7 @@ def touch_done(
     standard deviations of x and z at most ``sd_trans`` m and of theta at most ``sd_rot``
     rad, :func:`posterior_spread`) or the touch budget is spent (``len(result.events) >=
     budget``). Only a posterior's spread counts (the several-touch search's chains,
-    ``result.posterior["used"]``): the filter's kept pairs after one touch are far narrower
+    ``result.posterior.used``): the filter's kept pairs after one touch are far narrower
     than its error (docs/multitouch.md, "Planning the next touches")."""
     if not (sd_trans >= 0 and sd_rot >= 0):
         raise ValueError(f"sd_trans and sd_rot must be >= 0, got {sd_trans!r}, {sd_rot!r}")
@@ -648,7 +648,7 @@ def touch_done(
     sd = posterior_spread(result)["tool"]
     done = (sd[..., :2] <= sd_trans).all(-1) & (sd[..., 2] <= sd_rot)
     post = getattr(result, "posterior", None)  # the filter's kept pairs are no posterior
-    done &= torch.zeros_like(done) if post is None else post["used"].to(torch.bool)
+    done &= torch.zeros_like(done) if post is None else post.used.to(torch.bool)
     if budget is not None and len(result.events) >= int(budget):
         done = torch.ones_like(done)
     return done
@@ -968,7 +968,7 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     sd = {k_: v.to(f64).reshape(B, 3) for k_, v in posterior_spread(result).items()}
     post = getattr(result, "posterior", None)
     has_post = (
-        torch.zeros(B, dtype=torch.bool) if post is None else post["used"].to(torch.bool).reshape(B)
+        torch.zeros(B, dtype=torch.bool) if post is None else post.used.to(torch.bool).reshape(B)
     )
     fl_p = torch.tensor([cfg.wide_floor[0]] * 2 + [cfg.wide_floor[1]], dtype=f64)
     fl_f = torch.tensor([cfg.filter_floor[0]] * 2 + [cfg.filter_floor[1]], dtype=f64)

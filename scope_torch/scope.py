@@ -39,7 +39,16 @@ from .pose_search import PoseSearchConfig, sample_chains, search_pairs
 from .refine import RefineConfig, refine_kept
 from .resample import low_variance_resample, normalize_log_weights
 
-__all__ = ["ScopeConfig", "Scope", "ScopeResult", "PoseBelief", "se2_weighted_mean", "best_pairs"]
+__all__ = [
+    "ScopeConfig",
+    "Scope",
+    "ScopeResult",
+    "PoseBelief",
+    "SearchRecord",
+    "PosteriorRecord",
+    "se2_weighted_mean",
+    "best_pairs",
+]
 
 OBJECTS = ("poker", "tool")
 #: what a touch that one arm's noise hides does (:attr:`ScopeConfig.soft_touch`)
@@ -391,6 +400,68 @@ class PoseBelief:
 
 
 @dataclass
+class SearchRecord:
+    """The several-touch pose search of a result (:attr:`ScopeResult.search`), batch ``(*B)``.
+
+    Attributes:
+        used: ``(*B,)`` bool: the trials whose poses are the search's (the others, with fewer
+            than ``search.min_hits`` touches that hit, keep the filter's pairs and weights).
+        start_score: ``(*B,)`` the best pair score of the filter's kept pairs.
+        score: ``(*B, N_opp)`` the found pairs' scores.
+        xzt: ``{"poker", "tool"}: (*B, N_opp, 3)`` the filter's kept pairs before the search.
+        elapsed_s: the search's wall time (with its chains).
+    """
+
+    used: torch.Tensor
+    start_score: torch.Tensor
+    score: torch.Tensor
+    xzt: dict[str, torch.Tensor]
+    elapsed_s: float = 0.0
+
+    def to_dict(self) -> dict[str, torch.Tensor]:
+        """The flat form (the JSON keys): ``start_score``, ``score``, ``used``, ``xzt_poker``,
+        ``xzt_tool``, ``elapsed_s``."""
+        return {
+            "start_score": self.start_score,
+            "score": self.score,
+            "used": self.used,
+            **{f"xzt_{k}": v for k, v in self.xzt.items()},
+            "elapsed_s": torch.tensor(self.elapsed_s),
+        }
+
+
+@dataclass
+class PosteriorRecord:
+    """The several-touch search's posterior chains (:attr:`ScopeResult.posterior`).
+
+    Attributes:
+        used: ``(*B,)`` bool, as :attr:`SearchRecord.used`.
+        mean: ``{"poker", "tool"}: (*B, 3)`` the posterior means (:meth:`ScopeResult.estimate_xzt`
+            returns them for the used trials).
+        sd: ``{"poker", "tool"}: (*B, 3)`` the posterior standard deviations.
+        acceptance: ``(*B,)`` the share of accepted moves.
+        score: ``(*B, N_opp)`` S of the posterior samples kept as ``poses`` (equal weights).
+    """
+
+    used: torch.Tensor
+    mean: dict[str, torch.Tensor]
+    sd: dict[str, torch.Tensor]
+    acceptance: torch.Tensor
+    score: torch.Tensor
+
+    def to_dict(self) -> dict[str, torch.Tensor]:
+        """The flat form (the JSON keys): ``used``, ``acceptance``, ``mean_poker``,
+        ``mean_tool``, ``sd_poker``, ``sd_tool``, ``score``."""
+        return {
+            "used": self.used,
+            "acceptance": self.acceptance,
+            **{f"mean_{k}": v for k, v in self.mean.items()},
+            **{f"sd_{k}": v for k, v in self.sd.items()},
+            "score": self.score,
+        }
+
+
+@dataclass
 class ScopeResult:
     """What SCOPE returns for one event (or a batch of events: one more leading dimension).
 
@@ -411,17 +482,9 @@ class ScopeResult:
         touch_contacts: with several touches, {"poker", "tool"}: ContactBelief of every touch
             for the kept pairs, batch ``(..., K, N_opp)`` (``contacts`` holds the last touch's);
             None for a single touch.
-        search: when ``ScopeConfig.search`` ran: ``{"start_score" (...,): the best pair score
-            of the filter's kept pairs, "score" (..., N_opp): the found pairs' scores, "used"
-            (...,): the trials whose poses are the search's (the others, with fewer than
-            ``search.min_hits`` touches that hit, keep the filter's pairs and weights),
-            "xzt_poker", "xzt_tool" (..., N_opp, 3): the filter's kept pairs before the search,
-            "elapsed_s"}``; else None.
-        posterior: when the search's posterior chains ran (``search.chain_steps > 0``):
-            ``{"used" (...,) as in ``search``, "mean_poker", "mean_tool" (..., 3): the posterior
-            means (:meth:`estimate_xzt` returns them for the used trials), "sd_poker", "sd_tool"
-            (..., 3): the posterior standard deviations, "acceptance" (...,), "score" (...,
-            N_opp): S of the posterior samples kept as ``poses`` (equal weights)}``; else None.
+        search: a :class:`SearchRecord` when ``ScopeConfig.search`` ran; else None.
+        posterior: a :class:`PosteriorRecord` when the search's posterior chains ran
+            (``search.chain_steps > 0``); else None.
     """
 
     poses: dict[str, PoseBelief]
@@ -434,18 +497,18 @@ class ScopeResult:
     elapsed_s: float = 0.0
     events: list[ContactEvent] = field(default_factory=list)
     touch_contacts: dict[str, ContactBelief] | None = None
-    search: dict[str, torch.Tensor] | None = None
-    posterior: dict[str, torch.Tensor] | None = None
+    search: SearchRecord | None = None
+    posterior: PosteriorRecord | None = None
 
     def estimate_xzt(self) -> dict[str, torch.Tensor]:
         """Each object's estimated hand-plane pose, ``(..., 3)``: the weighted SE(2) mean of its
         kept pose particles, or, for the trials whose several-touch search ran its posterior
-        chains (``posterior["used"]``), the posterior mean of the chains' samples."""
+        chains (``posterior.used``), the posterior mean of the chains' samples."""
         out = {k: se2_weighted_mean(p.xzt, p.weights) for k, p in self.poses.items()}
         post = self.posterior
         if post is not None:
-            u = post["used"][..., None]
-            out = {k: torch.where(u, post[f"mean_{k}"].to(v), v) for k, v in out.items()}
+            u = post.used[..., None]
+            out = {k: torch.where(u, post.mean[k].to(v), v) for k, v in out.items()}
         return out
 
     def estimate(self) -> dict[str, torch.Tensor]:
@@ -483,7 +546,7 @@ class ScopeResult:
             },
             "elapsed_s": self.elapsed_s,
             **(
-                {"posterior": {k: lst(v) for k, v in self.posterior.items()}}
+                {"posterior": {k: lst(v) for k, v in self.posterior.to_dict().items()}}
                 if self.posterior is not None
                 else {}
             ),
@@ -1068,20 +1131,20 @@ class Scope:
             t_s = time.perf_counter()
             score = self._objective(ev, event, miss, search_w, nominal, pen_set)
             found, chains = self._search(score, event, nominal, final_xzt, gen)
-            search_info = {
-                "start_score": found.start_score,
-                "score": found.score,
-                "used": use,
-                **{f"xzt_{k}": final_xzt[k] for k in OBJECTS},
-            }
+            search_info = SearchRecord(
+                used=use,
+                start_score=found.start_score,
+                score=found.score,
+                xzt={k: final_xzt[k] for k in OBJECTS},
+            )
             if chains is not None:
-                posterior = {
-                    "used": use,
-                    "acceptance": chains.acceptance,
-                    **{f"mean_{k}": chains.mean[k] for k in OBJECTS},
-                    **{f"sd_{k}": chains.sd[k] for k in OBJECTS},
-                    "score": chains.score,
-                }
+                posterior = PosteriorRecord(
+                    used=use,
+                    mean=dict(chains.mean),
+                    sd=dict(chains.sd),
+                    acceptance=chains.acceptance,
+                    score=chains.score,
+                )
             if chains is None:  # the archive's best pairs, weighted by exp(spread * S)
                 kept_xzt, kept_lw = found.xzt, normalize_log_weights(c.search.spread * found.score)
             else:  # posterior samples, equally weighted: the belief the next touch is chosen by
@@ -1099,7 +1162,7 @@ class Scope:
             xzt = {
                 k: torch.gather(final_xzt[k], -2, draw[..., None].expand(*B, n, 3)) for k in OBJECTS
             }
-            search_info["elapsed_s"] = torch.tensor(time.perf_counter() - t_s)
+            search_info.elapsed_s = time.perf_counter() - t_s
         poses, contacts = {}, {}
         touch_contacts = {} if multi else None
         for k in OBJECTS:

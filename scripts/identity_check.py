@@ -28,6 +28,8 @@ SECTIONS = ("robot", "observer", "cpf_robot", "cpfgrasp", "scope", "refine", "pr
 
 
 def _flat(prefix: str, x: Any, out: dict[str, torch.Tensor]) -> None:
+    if hasattr(x, "to_dict") and not isinstance(x, dict):  # a typed record: its flat keys
+        x = x.to_dict()
     if isinstance(x, torch.Tensor):
         out[prefix] = x.detach().cpu().clone()
     elif isinstance(x, dict):

@@ -61,7 +61,7 @@ def run(a: argparse.Namespace) -> None:
         out["t"].append(time.perf_counter() - t)
         out["e_agg"].append(pose_errors(res, ev.truth)["e_agg"].double().tolist())
         if res.posterior is not None:
-            out["sd_tool"].append(res.posterior["sd_tool"].double().tolist())
+            out["sd_tool"].append(res.posterior.sd["tool"].double().tolist())
         m = sum(out["e_agg"][-1]) / len(out["e_agg"][-1])
         print(f"touch {k + 1}: E_agg {m:.2f} ({out['t'][-1]:.1f} s)", file=sys.stderr, flush=True)
     with open(a.json, "w") as f:

@@ -328,20 +328,20 @@ def test_one_touch_is_never_searched(touches):
 def test_search_in_scope_is_monotone_valid_and_deterministic(touches, searched):
     cfg, r = searched
     s = r.search
-    assert s is not None and s["score"].shape == (cfg.n_opp,)
-    assert float(s["score"][0]) <= float(s["start_score"]) + 1e-12
-    assert bool(torch.isfinite(s["score"]).all())
+    assert s is not None and s.score.shape == (cfg.n_opp,)
+    assert float(s.score[0]) <= float(s.start_score) + 1e-12
+    assert bool(torch.isfinite(s.score).all())
     scope = Scope(cfg)
     for k in ("poker", "tool"):
         assert bool(scope._valid(k, getattr(touches[0], k), r.poses[k].xzt).all())
         assert r.touch_contacts[k].indices.shape == (3, cfg.n_opp, cfg.n_clp)
     w = r.poses["tool"].weights
-    want = torch.softmax(SEARCH.spread * s["score"], -1)
+    want = torch.softmax(SEARCH.spread * s.score, -1)
     assert torch.allclose(w, want, rtol=1e-12, atol=1e-15)
     again = Scope(cfg).run_sequence(touches, seed=2)
     assert torch.equal(again.poses["tool"].xzt, r.poses["tool"].xzt)
     # the search changed the answer (it is not a no-op)
-    assert not torch.equal(s["xzt_tool"], r.poses["tool"].xzt)
+    assert not torch.equal(s.xzt["tool"], r.poses["tool"].xzt)
 
 
 def test_search_score_is_the_joint_contact_model_of_every_touch(touches, searched):
@@ -375,7 +375,7 @@ def test_search_score_is_the_joint_contact_model_of_every_touch(touches, searche
             normals=s.normals,
         )["L_J"]
         total = total + torch.diagonal(j)  # pair i = (poker i, tool i)
-    assert torch.allclose(r.search["score"], total, rtol=1e-9, atol=1e-9)
+    assert torch.allclose(r.search.score, total, rtol=1e-9, atol=1e-9)
 
 
 def test_trials_with_too_few_hits_keep_the_filter_pairs(touches):
@@ -407,10 +407,10 @@ def test_trials_with_too_few_hits_keep_the_filter_pairs(touches):
     seq = [stack_events([x, y]) for x, y in zip(a, b, strict=True)]
     cfg = ScopeConfig(**FAST, search=dataclasses.replace(SEARCH, min_hits=2))
     r = Scope(cfg).run_sequence(seq, seed=1)
-    assert r.search["used"].tolist() == [True, False]
+    assert r.search.used.tolist() == [True, False]
     for k in ("poker", "tool"):
-        assert torch.equal(r.poses[k].xzt[1], r.search[f"xzt_{k}"][1])
-        assert not torch.equal(r.poses[k].xzt[0], r.search[f"xzt_{k}"][0])
+        assert torch.equal(r.poses[k].xzt[1], r.search.xzt[k][1])
+        assert not torch.equal(r.poses[k].xzt[0], r.search.xzt[k][0])
     # nobody has four hits: the search does not run at all
     cfg4 = ScopeConfig(**FAST, search=dataclasses.replace(SEARCH, min_hits=4))
     r4 = Scope(cfg4).run_sequence(touches, seed=1)
@@ -480,15 +480,15 @@ def test_posterior_chains_in_scope(touches, chained, searched):
     weighted mean of the kept pairs."""
     cfg, r = chained
     post = r.posterior
-    assert post is not None and bool(post["used"])
+    assert post is not None and bool(post.used)
     n = cfg.n_opp
     assert torch.allclose(r.poses["tool"].weights, torch.full((n,), 1.0 / n, dtype=D))
     est = r.estimate_xzt()
     for k in ("poker", "tool"):
-        assert torch.equal(est[k], post[f"mean_{k}"])
-        assert bool((post[f"sd_{k}"] > 0).all())
+        assert torch.equal(est[k], post.mean[k])
+        assert bool((post.sd[k] > 0).all())
         assert bool(Scope(cfg)._valid(k, getattr(touches[0], k), r.poses[k].xzt).all())
-    assert not torch.equal(r.poses["tool"].xzt, r.search["xzt_tool"])  # not the archive
+    assert not torch.equal(r.poses["tool"].xzt, r.search.xzt["tool"])  # not the archive
     # the samples' scores: the joint contact model of every touch (as for the archive below)
     s = cfg.search
     total = torch.zeros(n, dtype=D)
@@ -505,11 +505,11 @@ def test_posterior_chains_in_scope(touches, chained, searched):
             e2, T["poker"], T["tool"], cfg.mu, cfg.n_f, s.gap_sigma, s.tangency_sigma
         )["L_J"]
         total = total + torch.diagonal(j)
-    assert torch.allclose(post["score"], total, rtol=1e-9, atol=1e-9)
+    assert torch.allclose(post.score, total, rtol=1e-9, atol=1e-9)
     again = Scope(cfg).run_sequence(touches, seed=2)
     assert torch.equal(again.estimate_xzt()["tool"], est["tool"])
     d = json.loads(json.dumps(r.to_dict()))
-    assert d["posterior"]["mean_tool"] == post["mean_tool"].tolist()
+    assert d["posterior"]["mean_tool"] == post.mean["tool"].tolist()
     assert d["estimate_xzt"]["tool"] == est["tool"].tolist()
     # without chains
     _, r0 = searched
@@ -527,7 +527,7 @@ def test_touch_score_is_the_objective_the_chains_sampled(touches, chained):
     sc = Scope(cfg)
     xzt = {k: r.poses[k].xzt for k in ("poker", "tool")}
     got = sc.touch_score(touches, xzt)
-    torch.testing.assert_close(got, r.posterior["score"], rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(got, r.posterior.score, rtol=1e-12, atol=1e-12)
     far = {"poker": xzt["poker"], "tool": xzt["tool"] + torch.tensor([0.0, 0.0, math.pi], dtype=D)}
     away = sc.touch_score(touches, {k: v[:1] for k, v in far.items()})
     tool_ok = sc._valid("tool", touches[0].tool, far["tool"][:1])
@@ -561,7 +561,7 @@ def test_chains_with_a_learned_prior_term(touches):
     assert full.shape == (5, 5) and pair.shape == (5,)
     assert torch.allclose(pair, torch.diagonal(full), rtol=1e-12, atol=1e-12)
     r = scope.run_sequence(touches, seed=3)
-    assert r.posterior is not None and bool(torch.isfinite(r.posterior["score"]).all())
+    assert r.posterior is not None and bool(torch.isfinite(r.posterior.score).all())
     for k in ("poker", "tool"):
         half = torch.tensor(cfg.init_box[k], dtype=D)
         assert bool((r.poses[k].xzt.abs() <= half + 1e-12).all())

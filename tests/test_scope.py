@@ -644,10 +644,10 @@ def test_a_soft_touch_is_used_by_the_search_and_skipped_on_request(touches):
         Scope(cfg).cpf.detected(soft.poker)
     )
     used = Scope(cfg).run_sequence([t0, soft], seed=2)
-    assert len(used.events) == 2 and bool(used.posterior["used"])
+    assert len(used.events) == 2 and bool(used.posterior.used)
     both = _summed_joint_contact(cfg, used, [t0, soft])
     first = _summed_joint_contact(cfg, used, [t0])
-    torch.testing.assert_close(used.posterior["score"], both, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(used.posterior.score, both, rtol=1e-6, atol=1e-6)
     assert bool((both > first).all())  # the soft touch's own L_J is in the score (and > 0)
 
     skip = ScopeConfig(**SOFT, soft_touch="skip")
@@ -674,7 +674,7 @@ def test_a_soft_first_touch_and_a_touch_neither_arm_detects(touches):
     cfg = ScopeConfig(**SOFT)
     soft = _soft(touches[0], "poker")
     r = Scope(cfg).run_sequence([soft, touches[1]], seed=5)
-    assert len(r.events) == 2 and bool(r.posterior["used"])
+    assert len(r.events) == 2 and bool(r.posterior.used)
     assert all(bool(torch.isfinite(r.estimate()[k]).all()) for k in ("poker", "tool"))
     dead = _soft(_soft(touches[2], "poker"), "tool")
     with pytest.warns(UserWarning, match=r"events\[1\].*neither arm.*left out"):
@@ -694,7 +694,7 @@ def test_a_soft_touch_in_one_trial_of_a_batch(touches):
     cfg = ScopeConfig(**SOFT)
     seq = [stack_events([touches[0], touches[2]]), stack_events([touches[1], _soft(touches[1])])]
     r = Scope(cfg).run_sequence(seq, seed=1)
-    assert r.posterior["used"].tolist() == [True, True]
+    assert r.posterior.used.tolist() == [True, True]
     roles = Scope(cfg)._touch_roles(seq)
     assert roles["full"].tolist() == [[True, True], [True, False]]
     assert roles["geo"].tolist() == [[False, False], [False, True]]

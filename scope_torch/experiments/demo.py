@@ -192,7 +192,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             c_err = float((result.contact_point() - event.truth.contact_point).norm()) * 1000
             print(f"  contact point error {c_err:.1f} mm")
         sd = posterior_spread(result)
-        post = result.posterior is not None and bool(result.posterior["used"])
+        post = result.posterior is not None and bool(result.posterior.used)
         spread: dict[str, Any] = {
             k: {
                 "x_mm": 1000 * float(sd[k][0]),
