@@ -34,25 +34,38 @@ in a fixed number of batched stages (no Python loop over proposals or trials):
    from ``standoff_max`` before the target to ``travel_max`` past it, which must be the
    target (within ``target_tol``).
 4. **The belief's prediction** for the best ``shortlist`` x k of the survivors
+   (``filter_shortlist`` x k after one touch, where fewer pokes meet the widened belief)
    (:func:`scope_torch.stroke.line_contact`: conservative advancement along the long stroke,
    ``predict_step``, batched over shortlist x kept pairs and draws of a widened belief): each
-   pose's hit, first-contact distance, contact normal and point. A candidate's **standoff**
-   is ``standoff_min`` or the earliest predicted contact plus ``travel_margin``, its
-   **travel** the latest predicted contact plus ``travel_margin`` (a guarded move: it stops at
-   the first contact, so the travel only bounds how far it goes when the tool is not there).
-   The final score adds the predicted hit probability and the share of predicted hits on the
-   target's own face, ``edge_margin`` clear of its edges, under the whole belief.
+   pose's hit, first-contact distance, contact normal and point. The widened belief: with a
+   posterior (several touches), ``wide_draws`` draws about the mean with standard deviations
+   ``wide_scale`` x the posterior's, at least ``wide_floor``, weighted ``wide_share``; after
+   one touch (the filter's kept pairs, far narrower than their error), ``filter_draws``
+   draws with the one-touch error's scale (``filter_floor`` for the tool,
+   ``filter_floor_poker`` for the poker), clipped to the prior box (``ScopeConfig.init_box``),
+   weighted ``filter_share``. A candidate's **standoff** is ``standoff_min`` or the earliest
+   predicted contact plus ``travel_margin``, its **travel** the latest predicted contact
+   plus ``travel_margin`` (a guarded move: it stops at the first contact, so the travel only
+   bounds how far it goes when the tool is not there). A kept pair in contact at the long
+   stroke's start rejects it; a widened draw there counts as no hit. The final score adds
+   the predicted hit probability and the share of predicted hits on the target's own face,
+   ``edge_margin`` clear of its edges, under the whole belief.
 5. **Realisation** of the shortlist's strokes (``path_poses`` poses from the standoff to the
    travel): IK of every pose from the target's joints (a few centimetres away: the kernel's
    rows stop on convergence, ``ik_tol``) within the joint limits, joints continuous along the
    stroke (``max_joint_step``); the poker clear of the holding hand's hardware by
    ``keepout_margin`` under every kept pair's poses at the stroke's start and at that pair's
-   predicted stop; and both whole arms at the stroke's start, target and end: arm-arm
+   predicted stop (a widened draw within the margin is a pose the poke does not serve); and
+   both whole arms at the stroke's start, target and end: arm-arm
    (``arm_clearance``), object-arm and table. The point sets' checks are culled exactly by
    bounding spheres (2 cm groups of an object's samples, each box's samples) and the holding
    arm is placed once per trial.
-6. **Choice** of ``k`` among the realisable ones: greedily by score, each pick lowering the
-   score of the candidates aimed near it (``spread``), so that the set covers several faces.
+6. **Choice** of ``k`` among the realisable ones that stay on the tool under the whole
+   widened belief: the weight of the poses the stroke meets clear of the holding hand's
+   hardware at least ``min_hit`` (where none reaches it, within ``hit_slack`` of the trial's
+   best); greedily
+   by score, each pick lowering the score of the candidates aimed near it (``spread``), so
+   that the set covers several faces.
 
 Why the planner keeps off edges: at an edge or corner the contact normal is any in a cone
 between the faces' normals, while the estimator's contact model takes the tool SDF's gradient
@@ -64,6 +77,12 @@ grasp plane) constrain the in-plane pose (x, z, theta) directly, where the broad
 Why the margins: ``keepout_margin`` (10 mm, as the touch rig's) covers the belief's spread of
 the poker's pose in the holding hand's frame (posterior standard deviations of 3-6 mm after a
 few touches) on top of the hardware's primitives; the check runs under every kept pair.
+
+Why the one-touch floors: after the first touch the filter's kept pairs are concentrated
+(tool sd ~2 mm / 2 deg) while the estimate is ~2.5 cm / 17 deg off (the tool; the poker ~1 cm /
+6 deg); pokes chosen under those pairs aimed at a tool that was not there
+(docs/multitouch.md, "Planning the next touches"). ``filter_floor`` and
+``filter_floor_poker`` are per-axis standard deviations of that error's scale.
 """
 
 from __future__ import annotations
@@ -195,7 +214,7 @@ class PlanConfig(PokeMix):
     path_poses: int = 10
     standoff_min: float = 0.02
     standoff_max: float = 0.05
-    travel_max: float = 0.04
+    travel_max: float = 0.06
     travel_margin: float = 0.005
     rim_share: float = 0.75
     rim_angle: float = math.radians(20.0)
@@ -213,9 +232,15 @@ class PlanConfig(PokeMix):
     predict_points: tuple[int, int] = (150, 300)
     wide_draws: int = 16
     wide_floor: tuple[float, float] = (0.005, math.radians(5.0))
-    filter_floor: tuple[float, float] = (0.02, math.radians(15.0))
+    filter_floor: tuple[float, float] = (0.025, math.radians(25.0))
+    filter_floor_poker: tuple[float, float] = (0.008, math.radians(7.0))
+    filter_draws: int = 48
+    filter_share: float = 1.0
     wide_scale: float = 2.0
     wide_share: float = 0.5
+    min_hit: float = 0.8
+    hit_slack: float = 0.1
+    filter_shortlist: float = 3.0
     target_tol: float = 0.003
     predict_step: float = 0.004
     rig: str | None = None
@@ -236,13 +261,18 @@ class PlanConfig(PokeMix):
             raise ValueError(
                 f"PlanConfig.ik_restarts must be an integer >= 0, got {self.ik_restarts!r}"
             )
-        for name in ("pool", "shortlist"):
+        for name in ("pool", "shortlist", "filter_shortlist"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 1:
                 raise ValueError(f"PlanConfig.{name} must be a number >= 1 (x k), got {v!r}")
         if self.shortlist > self.pool:
             raise ValueError(
                 f"PlanConfig: need shortlist <= pool, got {self.shortlist} > {self.pool}"
+            )
+        if self.filter_shortlist > self.pool:
+            raise ValueError(
+                "PlanConfig: need filter_shortlist <= pool, got "
+                f"{self.filter_shortlist} > {self.pool}"
             )
         if not (isinstance(self.ik_tol, (int, float)) and 0 < self.ik_tol <= 1e-4):
             raise ValueError(
@@ -273,6 +303,36 @@ class PlanConfig(PokeMix):
             raise ValueError("PlanConfig: need travel_max > travel_margin")
         if not 0.0 <= self.rim_share <= 1.0:
             raise ValueError(f"PlanConfig.rim_share must be in [0, 1], got {self.rim_share}")
+        for name in ("wide_draws", "filter_draws"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise ValueError(f"PlanConfig.{name} must be an integer >= 0, got {v!r}")
+        for name in ("wide_floor", "filter_floor", "filter_floor_poker"):
+            v = getattr(self, name)
+            ok = isinstance(v, (tuple, list)) and len(v) == 2
+            ok = ok and all(isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in v)
+            if not ok:
+                raise ValueError(
+                    f"PlanConfig.{name} must be (m >= 0, rad >= 0): a standard deviation of "
+                    f"translation and of rotation, got {v!r}"
+                )
+        for name in ("wide_share", "filter_share", "min_hit", "hit_slack"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise ValueError(f"PlanConfig.{name} must be a number in [0, 1], got {v!r}")
+            if (
+                name in ("wide_share", "filter_share")
+                and v > 0
+                and not (self.wide_draws if name == "wide_share" else self.filter_draws)
+            ):
+                raise ValueError(
+                    f"PlanConfig.{name} = {v} gives weight to widened draws, but their number "
+                    f"({'wide_draws' if name == 'wide_share' else 'filter_draws'}) is 0"
+                )
+        if not (isinstance(self.wide_scale, (int, float)) and self.wide_scale >= 0):
+            raise ValueError(
+                f"PlanConfig.wide_scale must be a number >= 0, got {self.wide_scale!r}"
+            )
 
 
 # ------------------------------------------------------------------------------------------
@@ -950,7 +1010,12 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     lap("mean_contact")
 
     # ---- 4. the shortlist: the belief's prediction on the long stroke ----------------------
-    S = min(S1, max(K, math.ceil(cfg.shortlist * K)))
+    post = getattr(result, "posterior", None)
+    has_post = (
+        torch.zeros(B, dtype=torch.bool) if post is None else post["used"].to(torch.bool).reshape(B)
+    )
+    short = cfg.shortlist if bool(has_post.all()) else max(cfg.shortlist, cfg.filter_shortlist)
+    S = min(S1, max(K, math.ceil(short * K)))
     sc0 = torch.where(alive, cand["score0"], torch.full_like(cand["score0"], -math.inf))
     top2 = sc0.topk(S, dim=-1).indices  # (B, S)
     alive = torch.gather(alive, 1, top2)
@@ -961,29 +1026,36 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     stats["pool"], stats["shortlist"] = S1, S
 
     # the prediction's poses: the kept pairs and draws of a widened belief about the mean (the
-    # kept pairs can be far narrower than the error, above all after one touch)
-    W = cfg.wide_draws
+    # kept pairs can be far narrower than the error, above all after one touch: the filter's
+    # pairs, without a posterior, get the one-touch error's scale, clipped to the prior box)
     n_keep = T_po_n.shape[1]
     xzt_m = {k_: v.to(f64).reshape(B, 3) for k_, v in result.estimate_xzt().items()}
     sd = {k_: v.to(f64).reshape(B, 3) for k_, v in posterior_spread(result).items()}
-    post = getattr(result, "posterior", None)
-    has_post = (
-        torch.zeros(B, dtype=torch.bool) if post is None else post["used"].to(torch.bool).reshape(B)
-    )
-    fl_p = torch.tensor([cfg.wide_floor[0]] * 2 + [cfg.wide_floor[1]], dtype=f64)
-    fl_f = torch.tensor([cfg.filter_floor[0]] * 2 + [cfg.filter_floor[1]], dtype=f64)
-    floor = torch.where(has_post[:, None], fl_p, fl_f)  # (B, 3)
+    W = cfg.wide_draws if bool(has_post.all()) else max(cfg.wide_draws, cfg.filter_draws)
+    share = torch.where(
+        has_post,
+        torch.tensor(cfg.wide_share if cfg.wide_draws else 0.0, dtype=f64),
+        torch.tensor(cfg.filter_share if cfg.filter_draws else 0.0, dtype=f64),
+    )  # (B,) the widened draws' weight
+
+    def sd3(v: tuple[float, float]) -> torch.Tensor:
+        return torch.tensor([v[0]] * 2 + [v[1]], dtype=f64)
+
+    box = getattr(getattr(result, "config", None), "init_box", None) or {}
     wide = {}
     for k_ in ("poker", "tool"):  # two objects, not a loop over proposals
+        fl_f = sd3(cfg.filter_floor if k_ == "tool" else cfg.filter_floor_poker)
+        floor = torch.where(has_post[:, None], sd3(cfg.wide_floor), fl_f)  # (B, 3)
         z_ = torch.randn(B, W, 3, generator=gen, dtype=f64)
         xw = xzt_m[k_][:, None] + torch.maximum(cfg.wide_scale * sd[k_], floor)[:, None] * z_
+        if k_ in box:  # the prior's support: nothing outside it is possible
+            half = torch.tensor(box[k_], dtype=f64)
+            xw = torch.maximum(torch.minimum(xw, half), -half)
         wide[k_] = geo.se2_to_matrix(xw) @ result.nominal[k_].to(f64)
     T_po_x = torch.cat((T_po_n, wide["poker"]), 1)  # (B, n + W, 4, 4)
     T_to_x = torch.cat((T_to_n, wide["tool"]), 1)
     if W:
-        w_x = torch.cat(
-            ((1 - cfg.wide_share) * w_n, torch.full((B, W), cfg.wide_share / W, dtype=f64)), 1
-        )
+        w_x = torch.cat(((1 - share[:, None]) * w_n, (share[:, None] / W).expand(B, W)), 1)
     else:
         w_x = w_n
     nx = T_po_x.shape[1]
@@ -998,11 +1070,12 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
         T_to_x[:, None].to(f32),
         **stroke_kw,
     )
-    hit = sc.hit  # (B, S, nx)
     dist = -cfg.standoff_max + sc.s.to(f64) * span
-    at_start = hit & (sc.s <= 0)
+    at_start = sc.hit & (sc.s <= 0)  # in contact at the long stroke's start
+    hit = sc.hit & ~at_start  # (B, S, nx) met on the way
     w_p = w_x[:, None]
     p_hit = (w_p * hit.to(f64)).sum(-1)
+    start_share = (w_p * at_start.to(f64)).sum(-1)
     inf = torch.full_like(dist, math.inf)
     d_first = torch.where(hit, dist, inf).amin(-1)
     d_last = torch.where(hit, dist, -inf).amax(-1)
@@ -1026,8 +1099,10 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     face_ok = hit & same & (e_pred >= cfg.edge_margin)
     face = (w_p * face_ok.to(f64)).sum(-1) / p_hit.clamp_min(1e-12)
     edge_share = (w_p * (hit & ~face_ok).to(f64)).sum(-1)
-    score = score0 + 3.0 * p_hit + 2.0 * face - 3.0 * edge_share
-    bad_pred = at_start.any(-1) | (p_hit <= 0)
+    score = score0 + 3.0 * p_hit + 2.0 * face - 3.0 * edge_share - 3.0 * start_share
+    # a kept pair in contact at the start: the stroke would start in the tool (rejected); a
+    # widened draw there only lowers the score (and counts as no hit)
+    bad_pred = at_start[..., :n_keep].any(-1) | (p_hit <= 0)
     stats["rejected_prediction"] = int((alive & bad_pred).sum())
     alive &= ~bad_pred
     lap("prediction")
@@ -1054,24 +1129,27 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     stats["rejected_ik_path"] = int((alive & ~ok_ik).sum())
     alive &= ok_ik
     lap("ik_path")
-    # the poker under every kept pair clear of the holding hand's hardware, and the tool of
-    # the poking hand's: under kept pair i the stroke runs from its start to pair i's
-    # predicted stop (or, for a pair it misses, to its end)
+    # the poker under every predicted pose (kept pairs and widened draws) clear of the holding
+    # hand's hardware, and the tool of the poking hand's: under pose i the stroke runs from its
+    # start to pose i's predicted stop (or, for a pose it misses, to its end)
     js = torch.stack((torch.zeros_like(j0), j0, torch.full_like(j0, P - 1)), -1)  # (B, S, 3)
     T_c = torch.gather(path, 2, js[..., None, None].expand(B, S, 3, 4, 4))  # (B, S, 3, 4, 4)
-    s_i = dist[..., :n_keep]  # (B, S, n) distance past the target
-    s_i = torch.where(hit[..., :n_keep], s_i, travel[..., None]).clamp(max=travel[..., None])
-    T_stop = T_w_pe0[:, :, None].expand(B, S, n_keep, 4, 4).clone()
+    s_i = torch.where(hit, dist, travel[..., None]).clamp(max=travel[..., None])  # (B, S, nx)
+    T_stop = T_w_pe0[:, :, None].expand(B, S, nx, 4, 4).clone()
     T_stop[..., :3, 3] = T_stop[..., :3, 3] + s_i[..., None] * d_w[:, :, None]
     T_chk = torch.cat(
-        (T_c[:, :, :1].expand(B, S, n_keep, 4, 4)[:, :, None], T_stop[:, :, None]), 2
-    )  # (B, S, 2, n, 4, 4)
-    pk_in = T_te_w[:, :, None, None] @ T_chk @ T_po_n[:, None, None]
+        (T_c[:, :, :1].expand(B, S, nx, 4, 4)[:, :, None], T_stop[:, :, None]), 2
+    )  # (B, S, 2, nx, 4, 4)
+    pk_in = T_te_w[:, :, None, None] @ T_chk @ T_po_x[:, None, None]
     x_te = geo.transform_points(pk_in, pk_sub).reshape(-1, len(pk_sub), 3)
-    near = arm_t.hand_near(x_te, pk_g, km).reshape(B, S, -1).any(-1)
-    tl_in = geo.invert(T_chk) @ T_w_te[:, None, None, None] @ T_to_n[:, None, None]
+    near_x = arm_t.hand_near(x_te, pk_g, km).reshape(B, S, 2, nx).any(2)  # (B, S, nx)
+    tl_in = geo.invert(T_chk) @ T_w_te[:, None, None, None] @ T_to_x[:, None, None]
     x_pe = geo.transform_points(tl_in, tl_sub).reshape(-1, len(tl_sub), 3)
-    near |= arm_p.hand_near(x_pe, tl_g, km).reshape(B, S, -1).any(-1)
+    near_x |= arm_p.hand_near(x_pe, tl_g, km).reshape(B, S, 2, nx).any(2)
+    # a kept pair within the margin rejects the poke; a widened draw within it counts as a
+    # pose the poke does not serve (the choice below asks for hits clear of the hardware)
+    near = near_x[..., :n_keep].any(-1)
+    p_clear = (w_p * (hit & ~near_x).to(f64)).sum(-1)  # (B, S)
     stats["rejected_keepout_belief"] = int((alive & near).sum())
     alive &= ~near
     lap("keepout_belief")
@@ -1116,6 +1194,16 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
             f"plan_touches: no realisable poke for trial {b} among {S} shortlisted of {M} "
             f"proposals; rejections: {stats}"
         )
+    # targets that stay on the tool under the whole (widened) belief: the predicted share of
+    # poses the stroke meets, clear of the holding hand's hardware, at least min_hit, or,
+    # where no realisable poke reaches it, the trial's best
+    stats["realisable"] = int(n_ok.sum())
+    p_best = torch.where(alive, p_clear, torch.zeros_like(p_clear)).amax(-1, keepdim=True)
+    floor_hit = torch.minimum(p_best - cfg.hit_slack, torch.full_like(p_best, cfg.min_hit))
+    sure = p_clear >= floor_hit - 1e-9
+    stats["rejected_min_hit"] = int((alive & ~sure).sum())
+    alive &= sure
+    n_ok = alive.sum(-1)
     sc_live = torch.where(alive, score, torch.full_like(score, -math.inf))
     d2 = torch.cdist(tgt_o, tgt_o) ** 2  # (B, S, S)
     chosen = torch.zeros(B, K, dtype=torch.long)
@@ -1130,7 +1218,7 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
         out_of = ~torch.isfinite(cur.amax(-1))
         cur = torch.where(out_of[:, None], sc_live, cur)
     repeated = (K - n_ok).clamp_min(0)
-    stats["realisable"] = int(n_ok.sum())
+    stats["kept"] = int(n_ok.sum())
     lap("choice")
     stats["stage_s"] = stage_s
 

@@ -153,6 +153,71 @@ def test_planned_strokes_cover_every_kept_pairs_contact(setup):
     assert bool((before_end | ~sc.hit).all()), dist[sc.hit & ~before_end]
 
 
+def _one_touch_draws(r, n, seed):
+    """``n`` pose pairs of the one-touch error's scale about the estimate of ``r`` (per-axis
+    normal with PlanConfig's ``filter_floor`` / ``filter_floor_poker`` standard deviations,
+    clipped to the prior box): the test's own draws, not the planner's."""
+    cfg = PlanConfig()
+    g = torch.Generator().manual_seed(seed)
+    out = {}
+    for k, (t, a) in (("tool", cfg.filter_floor), ("poker", cfg.filter_floor_poker)):
+        m = r.estimate_xzt()[k].double()
+        x = m + torch.tensor([t, t, a], dtype=torch.float64) * torch.randn(
+            n, 3, generator=g, dtype=torch.float64
+        )
+        half = torch.tensor(r.config.init_box[k], dtype=torch.float64)
+        x = torch.maximum(torch.minimum(x, half), -half)
+        out[k] = geo.se2_to_matrix(x) @ r.nominal[k].double()
+    return out
+
+
+def test_after_one_touch_the_pokes_meet_the_widened_belief(setup):
+    """After one touch the filter's kept pairs are far narrower than their error; the planned
+    strokes must meet the tool wherever the one-touch error's scale allows it to be. Under 64
+    pose pairs of that scale (the test's own draws, run by stroke_contact on the commanded
+    strokes: another method than the planner's line_contact on its own 48 draws), the planned
+    strokes meet the tool in most draws: the planner asks for ``min_hit`` (0.8) of its draws
+    where some realisable poke reaches it, and its estimate and ours each carry a binomial
+    error of ~0.06 at 0.8, so the mean over the K candidates is held to 0.65 (the pokes planned
+    from the kept pairs alone met 0.2-0.4 of such draws on the diagnosis rigs). And where a
+    draw meets the long line, its first contact lies before the commanded travel's end for
+    nearly all of them (the travel covers the widened belief's latest predicted contact plus
+    5 mm; a draw of ours beyond the planner's 48 may reach past it)."""
+    rigs, results, c = setup
+    r, cfg = results[0], PlanConfig()
+    assert r.posterior is None  # a one-touch belief: the filter's kept pairs
+    dr = _one_touch_draws(r, 64, seed=5)
+    sc = stroke_contact(
+        rigs[0].poker,
+        rigs[0].tool,
+        c.T_world_ee_path[:, None],  # (K, 1, P, 4, 4) x the draws
+        dr["poker"][None],
+        c.T_world_ee_tool,
+        dr["tool"][None],
+    )
+    share = sc.hit.double().mean(-1)  # (K,)
+    assert float(share.mean()) >= 0.65, share
+    A, d, span = _long_line(c, cfg)
+    E = A.clone()
+    E[:, :3, 3] += span * d
+    lc = line_contact(
+        rigs[0].poker,
+        rigs[0].tool,
+        A[:, None],
+        E[:, None],
+        dr["poker"][None],
+        c.T_world_ee_tool,
+        dr["tool"][None],
+        step=0.002,
+        n_bisect=8,
+    )
+    dist = -cfg.standoff_max + lc.s * span  # (K, draws) m past the target
+    met = lc.hit & (lc.s > 0)
+    beyond = met & (dist > c.travel[:, None])
+    assert int(met.sum()) > 0
+    assert float(beyond.sum()) <= 0.05 * float(met.sum()), dist[beyond]
+
+
 def test_line_contact_matches_a_fine_stroke_search(setup):
     """stroke.line_contact (conservative advancement, 4 mm floor) against stroke_contact on
     positions ~1 mm apart, both with every surface sample both ways, on the planned strokes'
@@ -215,6 +280,18 @@ def test_plan_touches_refuses_bad_input(setup):
         PlanConfig(shaft_offset=(0.02, 0.01))
     with pytest.raises(ValueError, match=r"PlanConfig.tip_tilt must be an angle in \[0, pi/2\)"):
         PlanConfig(tip_tilt=2.0)
+    with pytest.raises(ValueError, match=r"PlanConfig.min_hit must be a number in \[0, 1\]"):
+        PlanConfig(min_hit=1.5)
+    with pytest.raises(ValueError, match=r"PlanConfig.filter_share must be a number in \[0, 1\]"):
+        PlanConfig(filter_share=-0.1)
+    with pytest.raises(ValueError, match=r"PlanConfig.filter_floor must be \(m >= 0, rad >= 0\)"):
+        PlanConfig(filter_floor=(0.02,))
+    with pytest.raises(ValueError, match=r"PlanConfig.filter_floor_poker must be"):
+        PlanConfig(filter_floor_poker=(-0.01, 0.1))
+    with pytest.raises(ValueError, match="PlanConfig.filter_draws must be an integer >= 0"):
+        PlanConfig(filter_draws=-1)
+    with pytest.raises(ValueError, match="filter_draws"):
+        PlanConfig(filter_draws=0)  # filter_share 1.0 would weigh draws there are none of
 
 
 def test_posterior_spread_of_kept_pairs_and_the_stop_rule(setup):
