@@ -241,6 +241,8 @@ class PlanConfig(PokeMix):
     min_hit: float = 0.8
     hit_slack: float = 0.1
     filter_shortlist: float = 3.0
+    plane_weight: float = 2.0
+    plane_share: float = 0.5
     target_tol: float = 0.003
     predict_step: float = 0.004
     rig: str | None = None
@@ -316,7 +318,7 @@ class PlanConfig(PokeMix):
                     f"PlanConfig.{name} must be (m >= 0, rad >= 0): a standard deviation of "
                     f"translation and of rotation, got {v!r}"
                 )
-        for name in ("wide_share", "filter_share", "min_hit", "hit_slack"):
+        for name in ("wide_share", "filter_share", "min_hit", "hit_slack", "plane_share"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
                 raise ValueError(f"PlanConfig.{name} must be a number in [0, 1], got {v!r}")
@@ -329,6 +331,14 @@ class PlanConfig(PokeMix):
                     f"PlanConfig.{name} = {v} gives weight to widened draws, but their number "
                     f"({'wide_draws' if name == 'wide_share' else 'filter_draws'}) is 0"
                 )
+        if isinstance(self.plane_weight, bool) or not (
+            isinstance(self.plane_weight, (int, float))
+            and math.isfinite(self.plane_weight)
+            and self.plane_weight >= 0
+        ):
+            raise ValueError(
+                f"PlanConfig.plane_weight must be a finite number >= 0, got {self.plane_weight!r}"
+            )
         if not (isinstance(self.wide_scale, (int, float)) and self.wide_scale >= 0):
             raise ValueError(
                 f"PlanConfig.wide_scale must be a number >= 0, got {self.wide_scale!r}"
@@ -863,6 +873,22 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     d_w = _unit((axis_angle(ax * tilt[..., None]) @ (-n_w)[..., None])[..., 0])
     spin = 2 * math.pi * torch.rand(B, M, generator=gen, dtype=f64)
     psi = 2 * math.pi * torch.rand(B, M, generator=gen, dtype=f64)
+    # after one touch (no posterior): plane_share of the rim proposals approach in the holding
+    # hand's plane, and their tip pokes roll the poking hand's plane parallel to it (below):
+    # the belief's errors are in-plane motions of each hand's plane, so such a line stays in
+    # the tool's plane wherever the belief puts the tool
+    post = getattr(result, "posterior", None)
+    has_post = (
+        torch.zeros(B, dtype=torch.bool) if post is None else post["used"].to(torch.bool).reshape(B)
+    )
+    y_te = T_w_te[:, None, :3, 1]  # (B, 1, 3) the holding hand's plane normal
+    flat = (
+        (~has_post)[:, None]
+        & torch.gather(rim, 1, it)
+        & (torch.rand(B, M, generator=gen, dtype=f64) < cfg.plane_share)
+    )
+    d_in = _unit(d_w - (d_w * y_te).sum(-1, keepdim=True) * y_te)
+    d_w = torch.where(flat[..., None], d_in, d_w)
     lo, hi = cfg.shaft_offset
     off = torch.where(shaft, lo + (hi - lo) * torch.rand(B, M, generator=gen, dtype=f64), 0.0)
     pg = poker_frame(poker)
@@ -875,6 +901,15 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     R_tip = _frame(d_w, rod)
     R_shaft = _frame(rod, d_w)  # x (the leading side) along d
     R_frame = torch.where(shaft[..., None, None], R_shaft, R_tip)
+    # the roll that turns the poking hand's y (its plane's normal) closest to the holding
+    # hand's: u, E's y in the rolled frame's coordinates, t the target direction there
+    u_y = (F_po.transpose(-1, -2) @ T_po_m[:, None, :3, :3].transpose(-1, -2))[..., :, 1]
+    t_y = (R_tip.transpose(-1, -2) @ y_te[..., None])[..., 0]
+    psi_p = torch.atan2(
+        t_y[..., 1] * u_y[..., 0] - t_y[..., 0] * u_y[..., 1],
+        t_y[..., 0] * u_y[..., 0] + t_y[..., 1] * u_y[..., 1],
+    )
+    psi = torch.where(flat, psi_p, psi)
     roll = torch.where(shaft, torch.zeros_like(psi), psi)
     R_roll = axis_angle(torch.stack((0 * roll, 0 * roll, roll), -1))
     R_po = R_frame @ R_roll @ F_po.transpose(-1, -2)  # world <- poker object
@@ -925,6 +960,14 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
         + (spread_c / 0.03).clamp(max=1.0)
         + (ang / math.radians(45.0)).clamp(max=1.0)
         + 0.3 * torch.rand(B, M, generator=gen, dtype=f64)
+    )
+    # after one touch (no posterior): pokes whose line stays in the tool's grasp plane under
+    # the belief's errors (those are in-plane: x, z, theta of each hand's plane): the approach
+    # in the holding hand's plane and the poking hand's plane parallel to it
+    in_plane = 1.0 - ((d_w * y_te).sum(-1).abs() / math.sin(cfg.rim_angle)).clamp(max=1.0)
+    parallel = (T_w_pe0[..., :3, 1] * y_te).sum(-1).abs()
+    score0 = score0 + torch.where(
+        has_post[:, None], 0.0, cfg.plane_weight * (in_plane + parallel) / 2
     )
     score0 = torch.where(ok, score0, torch.full_like(score0, -math.inf))
     S1 = min(M, max(K, math.ceil(cfg.pool * K)))
@@ -1010,10 +1053,6 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     lap("mean_contact")
 
     # ---- 4. the shortlist: the belief's prediction on the long stroke ----------------------
-    post = getattr(result, "posterior", None)
-    has_post = (
-        torch.zeros(B, dtype=torch.bool) if post is None else post["used"].to(torch.bool).reshape(B)
-    )
     short = cfg.shortlist if bool(has_post.all()) else max(cfg.shortlist, cfg.filter_shortlist)
     S = min(S1, max(K, math.ceil(short * K)))
     sc0 = torch.where(alive, cand["score0"], torch.full_like(cand["score0"], -math.inf))
