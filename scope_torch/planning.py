@@ -768,7 +768,9 @@ def plan_touches(
     ``options`` override its fields. Returns a :class:`TouchCandidates` of ``k`` pokes for a
     single-trial result, a list of them (one per trial) for a batched one (trial batch
     ``(B,)``); ``info`` holds the planning time and the stages' survivors. Raises
-    :class:`PlanningError` when a trial has no realisable poke; a trial with fewer than ``k``
+    :class:`PlanningError` when a trial has no realisable poke (after two retries: four times
+    the proposals, then also four times the pool and shortlists and 2/3 of ``travel_max``); a
+    trial with fewer than ``k``
     repeats its best ones (``info["repeated"]``)."""
     t0 = time.perf_counter()
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
@@ -789,7 +791,18 @@ def plan_touches(
             out = _plan(result, int(k), 0 if seed is None else int(seed), cfg, B)
         except PlanningError:  # once more with four times the proposals
             big = replace(cfg, proposals=4 * cfg.proposals)
-            out = _plan(result, int(k), 1 + (0 if seed is None else int(seed)), big, B)
+            s0 = 0 if seed is None else int(seed)
+            try:
+                out = _plan(result, int(k), 1 + s0, big, B)
+            except PlanningError:  # a last time: four times the pool, shorter travels
+                big = replace(
+                    big,
+                    pool=4 * cfg.pool,
+                    shortlist=4 * cfg.shortlist,
+                    filter_shortlist=4 * cfg.filter_shortlist,
+                    travel_max=max(cfg.travel_margin * 2, 2 * cfg.travel_max / 3),
+                )
+                out = _plan(result, int(k), 2 + s0, big, B)
             for c in out:
                 c.info["retried"] = True
     dt = time.perf_counter() - t0

@@ -77,8 +77,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policy", default="info_gain")
     ap.add_argument("--candidates", type=int, default=24)
     ap.add_argument("--json", required=True)
+    ap.add_argument(
+        "--plan-options",
+        default="{}",
+        help="PlanConfig fields for every planning call, a JSON object (e.g. a variant)",
+    )
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
+    plan_opts = {
+        k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(a.plan_options).items()
+    }
     rigs = build_touch_rigs(
         range(a.seed, a.seed + a.trials), "wrench", "poker", quiet=True, n_candidates=a.candidates
     )
@@ -131,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         return ev
 
     def plan(result, k=24, seed=None, **kw):
-        cands = orig_plan(result, k=k, seed=seed, **kw)
+        cands = orig_plan(result, k=k, seed=seed, **{**plan_opts, **kw})
         for b, c in enumerate(cands):
             ln = _line(rigs[b], c)
             executed = []
@@ -191,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
         "trials": a.trials,
         "touches": a.touches,
         "policy": a.policy,
+        "plan_options": plan_opts,
         "run": out,
         "records": records,
         "calls": calls,

@@ -218,6 +218,35 @@ def test_after_one_touch_the_pokes_meet_the_widened_belief(setup):
     assert float(beyond.sum()) <= 0.05 * float(met.sum()), dist[beyond]
 
 
+def test_after_one_touch_rim_pokes_stay_in_the_tool_plane(setup):
+    """After one touch the belief's errors are in-plane motions of each hand's plane (x, z,
+    theta), so a poke whose line lies in the holding hand's plane, with the poking hand's
+    plane parallel to it, stays in the tool's plane wherever the belief puts the tool. With
+    ``plane_share = 1`` every planned poke aimed at a rim point (the target's tool normal
+    within ``rim_angle`` of the plane, from the mesh's nearest sample) approaches in the
+    holding hand's plane (|d . y| ~ 0: the projection is exact to rounding), and every such
+    tip poke has the poking hand's y parallel to the holding hand's (the closed-form roll;
+    the poker's E y is perpendicular to its axis, so the best roll reaches 1)."""
+    rigs, results, _ = setup
+    r, cfg = results[0], PlanConfig()
+    c = plan_touches(r, k=K, seed=4, plane_share=1.0)
+    tool = rigs[0].tool
+    est = r.estimate()["tool"]
+    y_t = c.T_world_ee_tool[:3, 1]
+    x_o = geo.transform_points(geo.invert(est), c.target_ee)
+    j = torch.cdist(x_o, tool.surface_points.double()).argmin(-1)
+    n_o = tool.surface_normals.double()[j]
+    y_o = est[:3, :3].T @ torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    rim = (n_o @ y_o).abs() <= math.sin(cfg.rim_angle) + 1e-9
+    d_w = c.T_world_ee_tool[:3, :3] @ c.direction_ee.T  # (3, K)
+    off_plane = (y_t @ d_w).abs()
+    parallel = (c.T_world_ee_path[:, 0, :3, 1] @ y_t).abs()
+    tip = torch.tensor([p == "tip" for p in c.part])
+    assert bool(rim.any())  # the planner prefers rim targets (rim_share 3/4)
+    assert float(off_plane[rim].max()) < 1e-6, off_plane
+    assert bool((parallel[rim & tip] > 0.999).all()), parallel
+
+
 def test_line_contact_matches_a_fine_stroke_search(setup):
     """stroke.line_contact (conservative advancement, 4 mm floor) against stroke_contact on
     positions ~1 mm apart, both with every surface sample both ways, on the planned strokes'
@@ -292,6 +321,12 @@ def test_plan_touches_refuses_bad_input(setup):
         PlanConfig(filter_draws=-1)
     with pytest.raises(ValueError, match="filter_draws"):
         PlanConfig(filter_draws=0)  # filter_share 1.0 would weigh draws there are none of
+    with pytest.raises(ValueError, match=r"PlanConfig.plane_share must be a number in \[0, 1\]"):
+        PlanConfig(plane_share=2)
+    with pytest.raises(ValueError, match="PlanConfig.plane_weight must be a finite number >= 0"):
+        PlanConfig(plane_weight=-1.0)
+    with pytest.raises(ValueError, match="filter_shortlist <= pool"):
+        PlanConfig(filter_shortlist=4.0)
 
 
 def test_posterior_spread_of_kept_pairs_and_the_stop_rule(setup):
