@@ -1162,7 +1162,34 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     # ---- 5. realisation: paths, IK, keep-out under every pair, collisions ---------------------
     P = cfg.path_poses
     uu = torch.linspace(0.0, 1.0, P, dtype=f64)
+
+    def mean_near(s_: torch.Tensor) -> torch.Tensor:
+        """(B, S, Q) the stroke at positions s_ (B, S, Q) under the mean: the poker within
+        the margin of the holding hand's hardware, or the tool of the poking hand's."""
+        T_ = T_w_pe0[:, :, None].expand(*s_.shape, 4, 4).clone()
+        T_[..., :3, 3] = T_[..., :3, 3] + s_[..., None] * d_w[:, :, None]
+        x_ = geo.transform_points(T_te_w[:, :, None] @ T_ @ T_po_m[:, None, None], pk_sub)
+        n_ = arm_t.hand_near(x_.reshape(-1, len(pk_sub), 3), pk_g, km)
+        x_ = geo.transform_points(geo.invert(T_) @ T_w_to[:, None, None], tl_sub)
+        n_ |= arm_p.hand_near(x_.reshape(-1, len(tl_sub), 3), tl_g, km)
+        return n_.reshape(s_.shape)
+
+    # where the tool is not met the stroke runs to its end: the travel stops short of the
+    # holding hand's hardware under the mean (before the first path pose past the target
+    # within the margin), and every pose of the final path is checked
     s_path = -standoff[..., None] + uu * (standoff + travel)[..., None]  # (B, S, P)
+    bad_s = mean_near(s_path) & (s_path > 0)
+    j_bad = torch.where(bad_s, torch.arange(P).expand_as(bad_s), P).amin(-1)  # (B, S)
+    s_prev = torch.gather(s_path, 2, (j_bad - 1).clamp(min=0)[..., None])[..., 0]
+    travel = torch.where(j_bad < P, s_prev.clamp(min=cfg.travel_margin), travel)
+    s_path = -standoff[..., None] + uu * (standoff + travel)[..., None]
+    near_path = mean_near(s_path).any(-1)
+    # the (possibly shortened) stroke must still cover every kept pair's predicted contact;
+    # a widened draw met past its end is a pose the poke does not serve
+    covered = hit & (dist <= travel[..., None])
+    near_path |= (hit & ~covered)[..., :n_keep].any(-1)
+    stats["rejected_keepout_path"] = int((alive & near_path).sum())
+    alive &= ~near_path
     path = T_w_pe0[:, :, None].expand(B, S, P, 4, 4).clone()
     path[..., :3, 3] = path[..., :3, 3] + s_path[..., None] * d_w[:, :, None]
     s_target = (P - 1) * standoff / (standoff + travel)
@@ -1186,7 +1213,7 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     # start to pose i's predicted stop (or, for a pose it misses, to its end)
     js = torch.stack((torch.zeros_like(j0), j0, torch.full_like(j0, P - 1)), -1)  # (B, S, 3)
     T_c = torch.gather(path, 2, js[..., None, None].expand(B, S, 3, 4, 4))  # (B, S, 3, 4, 4)
-    s_i = torch.where(hit, dist, travel[..., None]).clamp(max=travel[..., None])  # (B, S, nx)
+    s_i = torch.where(covered, dist, travel[..., None])  # (B, S, nx)
     T_stop = T_w_pe0[:, :, None].expand(B, S, nx, 4, 4).clone()
     T_stop[..., :3, 3] = T_stop[..., :3, 3] + s_i[..., None] * d_w[:, :, None]
     T_chk = torch.cat(
@@ -1201,7 +1228,7 @@ def _plan(result: Any, K: int, seed: int, cfg: PlanConfig, B: int) -> list[Touch
     # a kept pair within the margin rejects the poke; a widened draw within it counts as a
     # pose the poke does not serve (the choice below asks for hits clear of the hardware)
     near = near_x[..., :n_keep].any(-1)
-    p_clear = (w_p * (hit & ~near_x).to(f64)).sum(-1)  # (B, S)
+    p_clear = (w_p * (covered & ~near_x).to(f64)).sum(-1)  # (B, S)
     stats["rejected_keepout_belief"] = int((alive & near).sum())
     alive &= ~near
     lap("keepout_belief")

@@ -176,11 +176,12 @@ def test_after_one_touch_the_pokes_meet_the_widened_belief(setup):
     strokes must meet the tool wherever the one-touch error's scale allows it to be. Under 64
     pose pairs of that scale (the test's own draws, run by stroke_contact on the commanded
     strokes: another method than the planner's line_contact on its own 48 draws), the planned
-    strokes meet the tool in most draws: the planner asks for ``min_hit`` (0.8) of its draws
-    where some realisable poke reaches it, and its estimate and ours each carry a binomial
-    error of ~0.06 at 0.8, so the mean over the K candidates is held to 0.65 (the pokes planned
-    from the kept pairs alone met 0.2-0.4 of such draws on the diagnosis rigs). And where a
-    draw meets the long line, its first contact lies before the commanded travel's end for
+    strokes meet the tool in most of them: the planner keeps pokes that meet ``min_hit``
+    (0.8) of its own draws, or the best it can realise (here ~0.6: on this rig few pokes are
+    realisable), and the pokes planned from the kept pairs alone (the planner before the
+    one-touch floors) met 0.30 of these same draws, so the mean over the K candidates is held
+    to 0.5 (a binomial error of ~0.06 at 64 draws). And where a draw meets the long line,
+    its first contact lies before the commanded travel's end for
     nearly all of them (the travel covers the widened belief's latest predicted contact plus
     5 mm; a draw of ours beyond the planner's 48 may reach past it)."""
     rigs, results, c = setup
@@ -196,7 +197,7 @@ def test_after_one_touch_the_pokes_meet_the_widened_belief(setup):
         dr["tool"][None],
     )
     share = sc.hit.double().mean(-1)  # (K,)
-    assert float(share.mean()) >= 0.65, share
+    assert float(share.mean()) >= 0.5, share
     A, d, span = _long_line(c, cfg)
     E = A.clone()
     E[:, :3, 3] += span * d
