@@ -181,9 +181,10 @@ def test_after_one_touch_the_pokes_meet_the_widened_belief(setup):
     realisable), and the pokes planned from the kept pairs alone (the planner before the
     one-touch floors) met 0.30 of these same draws, so the mean over the K candidates is held
     to 0.5 (a binomial error of ~0.06 at 64 draws). And where a draw meets the long line,
-    its first contact lies before the commanded travel's end for
-    nearly all of them (the travel covers the widened belief's latest predicted contact plus
-    5 mm; a draw of ours beyond the planner's 48 may reach past it)."""
+    its first contact lies before the commanded travel's end for nearly all of them (the
+    travel covers the widened belief's latest predicted contact plus 5 mm; a draw of ours
+    beyond the planner's 48 may reach past it), unless the travel stops short of the holding
+    hand's hardware (where the tool is not met the poker runs to the end)."""
     rigs, results, c = setup
     r, cfg = results[0], PlanConfig()
     assert r.posterior is None  # a one-touch belief: the filter's kept pairs
@@ -214,9 +215,30 @@ def test_after_one_touch_the_pokes_meet_the_widened_belief(setup):
     )
     dist = -cfg.standoff_max + lc.s * span  # (K, draws) m past the target
     met = lc.hit & (lc.s > 0)
-    beyond = met & (dist > c.travel[:, None])
     assert int(met.sum()) > 0
-    assert float(beyond.sum()) <= 0.05 * float(met.sum()), dist[beyond]
+    beyond = (met & (dist > c.travel[:, None])).double().mean(-1)  # (K,)
+    # the travel stops short only where going on would bring the poker (the mean's) within
+    # the margin of the holding hand's hardware, or the tool of the poking hand's: then, by
+    # the simulator's keep-out (inflated by the margin: a superset of the planner's test),
+    # within one step of the planner's provisional path (at most 11 cm / 9) past the travel
+    ctx = rigs[0]._ctx
+    est = r.estimate()
+    step = (cfg.standoff_max + cfg.travel_max) / (cfg.path_poses - 1)
+    s_ = c.travel[:, None] + torch.linspace(0, step + 1e-3, 16, dtype=torch.float64)
+    T_ = c.T_world_ee_path[:, :1].expand(-1, 16, 4, 4).clone()
+    T_[..., :3, 3] = (
+        c.T_world_ee_path[:, :1, :3, 3] + (c.standoff[:, None] + s_)[..., None] * d[:, None]
+    )
+    x_te = geo.transform_points(
+        (geo.invert(c.T_world_ee_tool) @ T_ @ est["poker"])[..., None, :, :], ctx.poker_pts
+    )
+    m = cfg.keepout_margin
+    stop = ctx.keepout["tool"].inside(x_te, shrink=-m).flatten(1).any(-1)
+    x_pe = geo.transform_points(
+        (geo.invert(T_) @ c.T_world_ee_tool @ est["tool"])[..., None, :, :], ctx.tool_pts
+    )
+    stop |= ctx.keepout["poker"].inside(x_pe, shrink=-m).flatten(1).any(-1)
+    assert bool(((beyond <= 0.05) | stop).all()), (beyond, stop)
 
 
 def test_after_one_touch_rim_pokes_stay_in_the_tool_plane(setup):
