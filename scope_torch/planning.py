@@ -51,15 +51,18 @@ in a fixed number of batched stages (no Python loop over proposals or trials):
    the predicted hit probability and the share of predicted hits on the target's own face,
    ``edge_margin`` clear of its edges, under the whole belief.
 5. **Realisation** of the shortlist's strokes (``path_poses`` poses from the standoff to the
-   travel): IK of every pose from the target's joints (a few centimetres away: the kernel's
-   rows stop on convergence, ``ik_tol``) within the joint limits, joints continuous along the
-   stroke (``max_joint_step``); the poker clear of the holding hand's hardware by
-   ``keepout_margin`` under every kept pair's poses at the stroke's start and at that pair's
-   predicted stop (a widened draw within the margin is a pose the poke does not serve); and
-   both whole arms at the stroke's start, target and end: arm-arm
-   (``arm_clearance``), object-arm and table. The point sets' checks are culled exactly by
-   bounding spheres (2 cm groups of an object's samples, each box's samples) and the holding
-   arm is placed once per trial.
+   travel): where the tool is not met the poker runs to the end, so the travel stops short of
+   the holding hand's hardware under the mean (before the first path pose past the target
+   within ``keepout_margin``; the stroke must still cover every kept pair's predicted
+   contact) and every final pose is checked; IK of every pose from the target's joints (a few
+   centimetres away: the kernel's rows stop on convergence, ``ik_tol``) within the joint
+   limits, joints continuous along the stroke (``max_joint_step``); the poker clear of the
+   holding hand's hardware by ``keepout_margin`` under every kept pair's poses at the
+   stroke's start and at that pair's predicted stop (a widened draw within the margin is a
+   pose the poke does not serve); and both whole arms at the stroke's start, target and end:
+   arm-arm (``arm_clearance``), object-arm and table. The point sets' checks are culled
+   exactly by bounding spheres (2 cm groups of an object's samples, each box's samples) and
+   the holding arm is placed once per trial.
 6. **Choice** of ``k`` among the realisable ones that stay on the tool under the whole
    widened belief: the weight of the poses the stroke meets clear of the holding hand's
    hardware at least ``min_hit`` (where none reaches it, within ``hit_slack`` of the trial's
