@@ -153,6 +153,123 @@ def test_planned_strokes_cover_every_kept_pairs_contact(setup):
     assert bool((before_end | ~sc.hit).all()), dist[sc.hit & ~before_end]
 
 
+def _one_touch_draws(r, n, seed):
+    """``n`` pose pairs of the one-touch error's scale about the estimate of ``r`` (per-axis
+    normal with PlanConfig's ``filter_floor`` / ``filter_floor_poker`` standard deviations,
+    clipped to the prior box): the test's own draws, not the planner's."""
+    cfg = PlanConfig()
+    g = torch.Generator().manual_seed(seed)
+    out = {}
+    for k, (t, a) in (("tool", cfg.filter_floor), ("poker", cfg.filter_floor_poker)):
+        m = r.estimate_xzt()[k].double()
+        x = m + torch.tensor([t, t, a], dtype=torch.float64) * torch.randn(
+            n, 3, generator=g, dtype=torch.float64
+        )
+        half = torch.tensor(r.config.init_box[k], dtype=torch.float64)
+        x = torch.maximum(torch.minimum(x, half), -half)
+        out[k] = geo.se2_to_matrix(x) @ r.nominal[k].double()
+    return out
+
+
+def test_after_one_touch_the_pokes_meet_the_widened_belief(setup):
+    """After one touch the filter's kept pairs are far narrower than their error; the planned
+    strokes must meet the tool wherever the one-touch error's scale allows it to be. Under 64
+    pose pairs of that scale (the test's own draws, run by stroke_contact on the commanded
+    strokes: another method than the planner's line_contact on its own 48 draws), the planned
+    strokes meet the tool in most of them: the planner keeps pokes that meet ``min_hit``
+    (0.8) of its own draws, or the best it can realise (here ~0.6: on this rig few pokes are
+    realisable), and the pokes planned from the kept pairs alone (the planner before the
+    one-touch floors) met 0.30 of these same draws, so the mean over the K candidates is held
+    to 0.5 (a binomial error of ~0.06 at 64 draws). And where a draw meets the long line,
+    its first contact lies before the commanded travel's end for nearly all of them (the
+    travel covers the widened belief's latest predicted contact plus 5 mm; a draw of ours
+    beyond the planner's 48 may reach past it), unless the travel stops short of the holding
+    hand's hardware (where the tool is not met the poker runs to the end)."""
+    rigs, results, c = setup
+    r, cfg = results[0], PlanConfig()
+    assert r.posterior is None  # a one-touch belief: the filter's kept pairs
+    dr = _one_touch_draws(r, 64, seed=5)
+    sc = stroke_contact(
+        rigs[0].poker,
+        rigs[0].tool,
+        c.T_world_ee_path[:, None],  # (K, 1, P, 4, 4) x the draws
+        dr["poker"][None],
+        c.T_world_ee_tool,
+        dr["tool"][None],
+    )
+    share = sc.hit.double().mean(-1)  # (K,)
+    assert float(share.mean()) >= 0.5, share
+    A, d, span = _long_line(c, cfg)
+    E = A.clone()
+    E[:, :3, 3] += span * d
+    lc = line_contact(
+        rigs[0].poker,
+        rigs[0].tool,
+        A[:, None],
+        E[:, None],
+        dr["poker"][None],
+        c.T_world_ee_tool,
+        dr["tool"][None],
+        step=0.002,
+        n_bisect=8,
+    )
+    dist = -cfg.standoff_max + lc.s * span  # (K, draws) m past the target
+    met = lc.hit & (lc.s > 0)
+    assert int(met.sum()) > 0
+    beyond = (met & (dist > c.travel[:, None])).double().mean(-1)  # (K,)
+    # the travel stops short only where going on would bring the poker (the mean's) within
+    # the margin of the holding hand's hardware, or the tool of the poking hand's: then, by
+    # the simulator's keep-out (inflated by the margin: a superset of the planner's test),
+    # within one step of the planner's provisional path (at most 11 cm / 9) past the travel
+    ctx = rigs[0]._ctx
+    est = r.estimate()
+    step = (cfg.standoff_max + cfg.travel_max) / (cfg.path_poses - 1)
+    s_ = c.travel[:, None] + torch.linspace(0, step + 1e-3, 16, dtype=torch.float64)
+    T_ = c.T_world_ee_path[:, :1].expand(-1, 16, 4, 4).clone()
+    T_[..., :3, 3] = (
+        c.T_world_ee_path[:, :1, :3, 3] + (c.standoff[:, None] + s_)[..., None] * d[:, None]
+    )
+    x_te = geo.transform_points(
+        (geo.invert(c.T_world_ee_tool) @ T_ @ est["poker"])[..., None, :, :], ctx.poker_pts
+    )
+    m = cfg.keepout_margin
+    stop = ctx.keepout["tool"].inside(x_te, shrink=-m).flatten(1).any(-1)
+    x_pe = geo.transform_points(
+        (geo.invert(T_) @ c.T_world_ee_tool @ est["tool"])[..., None, :, :], ctx.tool_pts
+    )
+    stop |= ctx.keepout["poker"].inside(x_pe, shrink=-m).flatten(1).any(-1)
+    assert bool(((beyond <= 0.05) | stop).all()), (beyond, stop)
+
+
+def test_after_one_touch_rim_pokes_stay_in_the_tool_plane(setup):
+    """After one touch the belief's errors are in-plane motions of each hand's plane (x, z,
+    theta), so a poke whose line lies in the holding hand's plane, with the poking hand's
+    plane parallel to it, stays in the tool's plane wherever the belief puts the tool. With
+    ``plane_share = 1`` every planned poke aimed at a rim point (the target's tool normal
+    within ``rim_angle`` of the plane, from the mesh's nearest sample) approaches in the
+    holding hand's plane (|d . y| ~ 0: the projection is exact to rounding), and every such
+    tip poke has the poking hand's y parallel to the holding hand's (the closed-form roll;
+    the poker's E y is perpendicular to its axis, so the best roll reaches 1)."""
+    rigs, results, _ = setup
+    r, cfg = results[0], PlanConfig()
+    c = plan_touches(r, k=K, seed=4, plane_share=1.0)
+    tool = rigs[0].tool
+    est = r.estimate()["tool"]
+    y_t = c.T_world_ee_tool[:3, 1]
+    x_o = geo.transform_points(geo.invert(est), c.target_ee)
+    j = torch.cdist(x_o, tool.surface_points.double()).argmin(-1)
+    n_o = tool.surface_normals.double()[j]
+    y_o = est[:3, :3].T @ torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    rim = (n_o @ y_o).abs() <= math.sin(cfg.rim_angle) + 1e-9
+    d_w = c.T_world_ee_tool[:3, :3] @ c.direction_ee.T  # (3, K)
+    off_plane = (y_t @ d_w).abs()
+    parallel = (c.T_world_ee_path[:, 0, :3, 1] @ y_t).abs()
+    tip = torch.tensor([p == "tip" for p in c.part])
+    assert bool(rim.any())  # the planner prefers rim targets (rim_share 3/4)
+    assert float(off_plane[rim].max()) < 1e-6, off_plane
+    assert bool((parallel[rim & tip] > 0.999).all()), parallel
+
+
 def test_line_contact_matches_a_fine_stroke_search(setup):
     """stroke.line_contact (conservative advancement, 4 mm floor) against stroke_contact on
     positions ~1 mm apart, both with every surface sample both ways, on the planned strokes'
@@ -215,6 +332,24 @@ def test_plan_touches_refuses_bad_input(setup):
         PlanConfig(shaft_offset=(0.02, 0.01))
     with pytest.raises(ValueError, match=r"PlanConfig.tip_tilt must be an angle in \[0, pi/2\)"):
         PlanConfig(tip_tilt=2.0)
+    with pytest.raises(ValueError, match=r"PlanConfig.min_hit must be a number in \[0, 1\]"):
+        PlanConfig(min_hit=1.5)
+    with pytest.raises(ValueError, match=r"PlanConfig.filter_share must be a number in \[0, 1\]"):
+        PlanConfig(filter_share=-0.1)
+    with pytest.raises(ValueError, match=r"PlanConfig.filter_floor must be \(m >= 0, rad >= 0\)"):
+        PlanConfig(filter_floor=(0.02,))
+    with pytest.raises(ValueError, match=r"PlanConfig.filter_floor_poker must be"):
+        PlanConfig(filter_floor_poker=(-0.01, 0.1))
+    with pytest.raises(ValueError, match="PlanConfig.filter_draws must be an integer >= 0"):
+        PlanConfig(filter_draws=-1)
+    with pytest.raises(ValueError, match="filter_draws"):
+        PlanConfig(filter_draws=0)  # filter_share 1.0 would weigh draws there are none of
+    with pytest.raises(ValueError, match=r"PlanConfig.plane_share must be a number in \[0, 1\]"):
+        PlanConfig(plane_share=2)
+    with pytest.raises(ValueError, match="PlanConfig.plane_weight must be a finite number >= 0"):
+        PlanConfig(plane_weight=-1.0)
+    with pytest.raises(ValueError, match="filter_shortlist <= pool"):
+        PlanConfig(filter_shortlist=4.0)
 
 
 def test_posterior_spread_of_kept_pairs_and_the_stop_rule(setup):
