@@ -100,6 +100,7 @@ import numpy as np
 import torch
 
 from . import geometry as geo
+from .point_index import derived_table
 from .poke_geometry import PokeMix, check_index, poker_frame, shaft_radius
 from .robot.surfaces import primitive_sdf, sample_primitive_surface
 from .stroke import axis_angle, line_contact
@@ -625,16 +626,6 @@ def _rig(path: str | None, width_tool: float, width_poker: float) -> dict[str, A
 # ------------------------------------------------------------------------------------------
 # the objects' geometry
 # ------------------------------------------------------------------------------------------
-def _cached(obj: Any, key: Any, fn: Any) -> Any:
-    tables = getattr(obj, "derived_tables", None)
-    if isinstance(tables, dict) and key in tables:
-        return tables[key]
-    v = fn()
-    if isinstance(tables, dict):
-        tables[key] = v
-    return v
-
-
 def edge_distance(obj: Any, edge_angle: float = math.radians(30.0)) -> torch.Tensor:
     """``(N,)`` for each surface sample of ``obj``: the distance (m) to the nearest sample of
     another face, i.e. whose normal is more than ``edge_angle`` from its own (an upper bound
@@ -661,7 +652,7 @@ def edge_distance(obj: Any, edge_angle: float = math.radians(30.0)) -> torch.Ten
             out[todo[hit]] = d[hit, first[hit]]
         return torch.as_tensor(out)
 
-    return _cached(obj, ("edge_distance", round(float(edge_angle), 9)), build)
+    return derived_table(obj, ("edge_distance", round(float(edge_angle), 9)), build)
 
 
 def _point_set(obj: Any, stride: int) -> tuple[torch.Tensor, _Groups]:
@@ -672,7 +663,7 @@ def _point_set(obj: Any, stride: int) -> tuple[torch.Tensor, _Groups]:
         p = obj.surface_points.detach().to(torch.float64)[::stride]
         return p, _cell_groups(p)
 
-    return _cached(obj, ("plan_point_set", int(stride)), build)
+    return derived_table(obj, ("plan_point_set", int(stride)), build)
 
 
 # ------------------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ import torch
 from . import fast
 from . import geometry as geo
 
-__all__ = ["PointClusters", "point_clusters", "cached_clusters", "surface_clusters"]
+__all__ = ["PointClusters", "point_clusters", "derived_table", "surface_clusters"]
 
 
 class PointClusters:
@@ -214,9 +214,10 @@ def point_clusters(pts: torch.Tensor, weights: torch.Tensor | None = None) -> Po
     return PointClusters(p.cpu(), weights=None if w is None else w.cpu())
 
 
-def cached_clusters(obj: Any, key: tuple, build: Callable[[], PointClusters]) -> PointClusters:
-    """``build()`` once per ``key`` in the object model's ``derived_tables`` (point clusters are
-    ~10 ms to build; an object without that store gets them built per call)."""
+def derived_table(obj: Any, key: tuple, build: Callable[[], Any]) -> Any:
+    """``build()`` once per ``key`` in the object model's ``derived_tables``: point clusters
+    (~10 ms to build) and other tables derived from an object's geometry alone; an object
+    without that store gets them built per call."""
     tables = getattr(obj, "derived_tables", None)
     if isinstance(tables, dict) and key in tables:
         return tables[key]
@@ -228,7 +229,7 @@ def cached_clusters(obj: Any, key: tuple, build: Callable[[], PointClusters]) ->
 
 def surface_clusters(obj: Any, dtype: torch.dtype) -> PointClusters:
     """:class:`PointClusters` of ``obj.surface_points`` in ``dtype``, kept on the model."""
-    return cached_clusters(
+    return derived_table(
         obj,
         ("surface_clusters", dtype),
         lambda: point_clusters(torch.as_tensor(obj.surface_points).to(dtype)),

@@ -33,7 +33,7 @@ from .events import ContactEvent, check_covariance, stack_events
 from .geometry import se2_weighted_mean
 from .grasp import grasp_valid
 from .losses import LOSS_NAMES, PAIR_LOSSES, PairContext, pair_score, penetration_term
-from .point_index import PointClusters, cached_clusters, point_clusters
+from .point_index import PointClusters, derived_table, point_clusters
 from .pose_prior import UniformBoxPrior
 from .pose_search import PoseSearchConfig, sample_chains, search_pairs
 from .refine import RefineConfig, refine_kept
@@ -927,7 +927,7 @@ class Scope:
 
     def _penetration_clusters(self, obj: Any, dtype: torch.dtype) -> PointClusters:
         """The poker's N_PP point set, clustered: built once per (object, point-set settings,
-        dtype) and kept on the object model (:func:`~scope_torch.point_index.cached_clusters`)."""
+        dtype) and kept on the object model (:func:`~scope_torch.point_index.derived_table`)."""
         c = self.config
         key = (
             "penetration_clusters",
@@ -936,7 +936,7 @@ class Scope:
             c.penetration_points,
             dtype,
         )
-        return cached_clusters(obj, key, lambda: point_clusters(*self._penetration_set(obj, dtype)))
+        return derived_table(obj, key, lambda: point_clusters(*self._penetration_set(obj, dtype)))
 
     def _pair_losses(
         self,

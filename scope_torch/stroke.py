@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import torch
 
 from . import geometry as geo
-from .point_index import PointClusters, cached_clusters
+from .point_index import PointClusters, derived_table
 
 __all__ = [
     "StrokeContact",
@@ -125,7 +125,7 @@ def _clusters(obj, points: torch.Tensor) -> PointClusters:
     search of many candidates reuses the same surface samples call after call)."""
     pts = points.detach().cpu().contiguous()
     key = ("stroke_clusters", pts.dtype, tuple(pts.shape), hash(pts.numpy().tobytes()))
-    return cached_clusters(obj, key, lambda: PointClusters(pts))
+    return derived_table(obj, key, lambda: PointClusters(pts))
 
 
 class _Gap:
