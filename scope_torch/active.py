@@ -44,6 +44,7 @@ from typing import Any
 import torch
 
 from . import geometry as geo
+from .point_index import derived_table
 
 __all__ = [
     "POLICIES",
@@ -220,20 +221,17 @@ def _reverse_margin(poker: Any, tool: Any, n: int | None) -> float:
     :func:`~scope_torch.stroke.stroke_contact`): the tested poker samples' coverage radius
     of the poker's surface (the farthest of its dense samples from the subset, plus the dense
     samples' own largest spacing) plus both SDFs' error bounds. Cached on the poker model."""
-    key = ("reverse_margin", n)
-    tables = getattr(poker, "derived_tables", None)
-    if isinstance(tables, dict) and key in tables:
-        h = tables[key]
-    else:
+
+    def build() -> float:
         from scipy.spatial import cKDTree
 
         # nearest-neighbour queries (a k-d tree): no (N, N) distance matrix for a dense mesh
         full = torch.as_tensor(poker.surface_points).detach().to(torch.float64).cpu().numpy()
         sub = _subset(torch.from_numpy(full), n, torch.float64).numpy()
         spacing = cKDTree(full).query(full, k=2)[0][:, 1].max()  # nearest other sample
-        h = float(cKDTree(sub).query(full)[0].max()) + float(spacing)
-        if isinstance(tables, dict):
-            tables[key] = h
+        return float(cKDTree(sub).query(full)[0].max()) + float(spacing)
+
+    h = derived_table(poker, ("reverse_margin", n), build)
     return h + float(poker.sdf_error_bound) + float(tool.sdf_error_bound)
 
 

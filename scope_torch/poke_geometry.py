@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from .point_index import derived_table
+
 __all__ = ["PokeMix", "check_index", "poker_frame", "shaft_radius"]
 
 
@@ -70,21 +72,18 @@ def poker_frame(poker: Any) -> dict[str, torch.Tensor]:
     nominal grasp), ``apex`` (the contact-region sample furthest along the axis), ``region``
     (the contact-region samples) and ``u0`` (E's x made orthogonal to the axis, unit). Cached
     on the model (``derived_tables``)."""
-    tables = getattr(poker, "derived_tables", None)
-    key = ("poker_frame",)
-    if isinstance(tables, dict) and key in tables:
-        return tables[key]
-    T = poker.T_ee_obj_nominal.to(torch.float64)
-    axis = T[2, :3]
-    pts = poker.surface_points.to(torch.float64)
-    reg = poker.contact_region.to(torch.bool)
-    h = pts @ axis
-    i = int(torch.nonzero(reg)[:, 0][h[reg].argmax()])
-    x = T[0, :3] - (T[0, :3] @ axis) * axis
-    out = {"axis": axis, "apex": pts[i], "region": pts[reg], "u0": x / x.norm()}
-    if isinstance(tables, dict):
-        tables[key] = out
-    return out
+
+    def build() -> dict[str, torch.Tensor]:
+        T = poker.T_ee_obj_nominal.to(torch.float64)
+        axis = T[2, :3]
+        pts = poker.surface_points.to(torch.float64)
+        reg = poker.contact_region.to(torch.bool)
+        h = pts @ axis
+        i = int(torch.nonzero(reg)[:, 0][h[reg].argmax()])
+        x = T[0, :3] - (T[0, :3] @ axis) * axis
+        return {"axis": axis, "apex": pts[i], "region": pts[reg], "u0": x / x.norm()}
+
+    return derived_table(poker, ("poker_frame",), build)
 
 
 def shaft_radius(frame: dict[str, torch.Tensor], offset: torch.Tensor) -> torch.Tensor:
