@@ -176,6 +176,8 @@ class JointContact:
                 raise ValueError(
                     f"JointContact: {name} must be {self.dtype} (the model's dtype), got {T.dtype}"
                 )
+            if not bool(torch.isfinite(T).all()):  # the kernel would index the grid with NaN
+                raise ValueError(f"JointContact: {name} contains NaN or inf")
         b = self.b
         T_wp = self.T_wp0 @ T_poker  # (*B, Np, 4, 4)
         T_wt = self.T_wt0 @ T_tool
@@ -246,7 +248,7 @@ class JointContact:
         self, T_rel: torch.Tensor, Tt: torch.Tensor, T_et: torch.Tensor, pair: tuple
     ) -> dict[str, torch.Tensor]:
         """The same model in one fused kernel call (``joint_contact_pairs``): the eager
-        path's operations per placement, in C++ (agreement tested to ~1e-12)."""
+        path's operations per placement, in C++ (agreement tested at 1e-11 relative)."""
         b, dt = self.b, self.dtype
         batch = torch.broadcast_shapes(T_rel.shape[:-2], Tt.shape[:-2], T_et.shape[:-2])
         S = math.prod(batch)
@@ -259,7 +261,7 @@ class JointContact:
             w, W = self.arms[k]
             lead = w.shape[:b]
             arm += [
-                rows(w.reshape(*lead, *pair, 6), (6,)),
+                rows(w.reshape(*lead, *pair, 6).to(dt), (6,)),
                 rows(W.reshape(*W.shape[:b], *pair, 6).to(dt), (6,)),
             ]
         K = self.cone.consts(dt)

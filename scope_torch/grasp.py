@@ -46,6 +46,8 @@ def grasp_valid(
     """
     c = finger_centres(width, T_ee_obj.dtype, T_ee_obj.device)  # (w..., 2, 3)
     c_obj = geo.transform_points(geo.invert(T_ee_obj), c)
+    if not bool(torch.isfinite(c_obj).all()):
+        raise ValueError("grasp_valid: T_ee_obj or width contains NaN or inf")
     if hasattr(obj, "min_sdf") and c_obj.dtype in (torch.float32, torch.float64):
         # one fused lookup per pad (scope_torch.fast where available): the pad centres as
         # placements of the origin, so the kernel reads exactly the points c_obj

@@ -78,13 +78,12 @@ grasp plane) constrain the in-plane pose (x, z, theta) directly, where the broad
 (normals along the finger axis) do it only through the holding arm's noisy wrench.
 
 Why the margins: ``keepout_margin`` (10 mm, as the touch rig's) covers the belief's spread of
-the poker's pose in the holding hand's frame (posterior standard deviations of 3-6 mm after a
-few touches) on top of the hardware's primitives; the check runs under every kept pair.
+the poker's pose in the holding hand's frame after a few touches (its posterior spread:
+docs/multitouch.md) on top of the hardware's primitives; the check runs under every kept pair.
 
-Why the one-touch floors: after the first touch the filter's kept pairs are concentrated
-(tool sd ~2 mm / 2 deg) while the estimate is ~2.5 cm / 17 deg off (the tool; the poker ~1 cm /
-6 deg); pokes chosen under those pairs aimed at a tool that was not there
-(docs/multitouch.md, "Planning the next touches"). ``filter_floor`` and
+Why the one-touch floors: after the first touch the filter's kept pairs are far more
+concentrated than the estimate's error, so pokes chosen under those pairs aimed at a tool that
+was not there (measured: docs/multitouch.md, "Planning the next touches"). ``filter_floor`` and
 ``filter_floor_poker`` are per-axis standard deviations of that error's scale.
 """
 

@@ -216,8 +216,8 @@ def point_clusters(pts: torch.Tensor, weights: torch.Tensor | None = None) -> Po
 
 def derived_table(obj: Any, key: tuple, build: Callable[[], Any]) -> Any:
     """``build()`` once per ``key`` in the object model's ``derived_tables``: point clusters
-    (~10 ms to build) and other tables derived from an object's geometry alone; an object
-    without that store gets them built per call."""
+    and other tables derived from an object's geometry alone; an object without that store
+    gets them built per call."""
     tables = getattr(obj, "derived_tables", None)
     if isinstance(tables, dict) and key in tables:
         return tables[key]

@@ -1003,6 +1003,8 @@ class Scope:
                     raise ValueError(
                         f"particles[{k!r}] must have shape {(*B, c.n_opp, 3)}, got {tuple(v.shape)}"
                     )
+                if not bool(torch.isfinite(v).all()):
+                    raise ValueError(f"particles[{k!r}] contains NaN or inf")
                 xzt[k] = v.clone()
         pen_pts = self._penetration_points(event.poker.object, dtype)  # refinement's
         pen_set = None  # the poker's N_PP point set, clustered once per run
@@ -1262,6 +1264,8 @@ class Scope:
                     f"xzt[{k!r}] must have batch {B} and dtype {dtype}, got "
                     f"{tuple(v.shape)} {v.dtype}"
                 )
+            if not bool(torch.isfinite(v).all()):
+                raise ValueError(f"xzt[{k!r}] contains NaN or inf")
         if xzt["poker"].shape != xzt["tool"].shape:
             raise ValueError("xzt['poker'] and xzt['tool'] must have the same shape")
         ev = self._stack_touches(touches)

@@ -247,25 +247,33 @@ def test_joint_contact_with_both_normals_fits_the_truth_at_edges():
         contact_model.joint_contact(*args, normals="poker")
 
 
-def test_a_prepared_joint_contact_model_scores_like_the_function_and_checks_dtype():
-    """contact_model.JointContact, built once per event and called on many hypotheses, gives
-    what joint_contact gives (the same operations on the same values: equal), for the table
-    and the pairwise form, and refuses hypotheses in another dtype than it was built for."""
+def test_a_prepared_joint_contact_model_on_a_batch_scores_each_trial_as_alone():
+    """contact_model.JointContact, built once on a batch of two events and called on many
+    hypotheses per trial, gives each trial what joint_contact gives on that trial's event
+    alone (another batch layout of the same per-placement model: 1e-12 relative), for the
+    table and the pairwise form; it refuses hypotheses in another dtype or with NaN."""
     from scope_torch import sim
+    from scope_torch.events import stack_events
 
-    ev = sim.sample_dual_arm_event(seed=0)
-    tr = ev.truth
+    evs = [sim.sample_dual_arm_event(seed=s) for s in (0, 1)]
+    ev = stack_events(evs)
     steps = torch.tensor([[0.0, 0, 0], [0.004, -0.002, 0.03], [-0.003, 0.001, -0.05]])
     moved = geo.se2_to_matrix(steps.double())
-    Tp, Tt = moved @ tr.T_ee_obj["poker"], moved.flip(0) @ tr.T_ee_obj["tool"]
-    args = (0.4, 8, 1e-3, 0.3, (0.05, 0.002), "both")
-    model = contact_model.JointContact(ev, *args)
-    for pairwise in (False, True):
-        want = contact_model.joint_contact(ev, Tp, Tt, *args[:5], pairwise, args[5])
-        got = model(Tp, Tt, pairwise=pairwise)
-        assert set(got) == set(want)
-        for k in want:
-            assert torch.equal(got[k], want[k]), k
-    assert model(Tp, Tt)["L_J"].shape == (3, 3)
+    Tp = torch.stack([moved @ e.truth.T_ee_obj["poker"] for e in evs])  # (2, 3, 4, 4)
+    Tt = torch.stack([moved.flip(0) @ e.truth.T_ee_obj["tool"] for e in evs])
+    args = (0.4, 8, 1e-3, 0.3, (0.05, 0.002))
+    for normals in ("tool", "both"):
+        model = contact_model.JointContact(ev, *args, normals)
+        for pairwise in (False, True):
+            got = model(Tp, Tt, pairwise=pairwise)
+            assert got["L_J"].shape == ((2, 3) if pairwise else (2, 3, 3))
+            for b, e in enumerate(evs):
+                want = contact_model.joint_contact(e, Tp[b], Tt[b], *args, pairwise, normals)
+                for k in ("L_J", "gap", "qp_tool", "qp_poker"):
+                    torch.testing.assert_close(got[k][b], want[k], rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match=r"T_poker must be torch.float64"):
         model(Tp.float(), Tt.float())
+    bad = Tt.clone()
+    bad[0, 1, 0, 3] = float("nan")
+    with pytest.raises(ValueError, match="T_tool contains NaN"):
+        model(Tp, bad)

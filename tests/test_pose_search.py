@@ -536,6 +536,10 @@ def test_touch_score_is_the_objective_the_chains_sampled(touches, chained):
         sc.touch_score(touches, {"poker": xzt["poker"], "tool": xzt["tool"][0]})
     with pytest.raises(ValueError, match="dtype"):
         sc.touch_score(touches, {k: v.float() for k, v in xzt.items()})
+    nan = xzt["tool"].clone()
+    nan[0, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"xzt\['tool'\] contains NaN"):
+        sc.touch_score(touches, {"poker": xzt["poker"], "tool": nan})
     with pytest.raises(ValueError, match="needs ScopeConfig.search"):
         Scope(ScopeConfig(**FAST, search=None)).touch_score(touches, xzt)
 

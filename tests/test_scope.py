@@ -149,6 +149,10 @@ def test_init_from_previous_particles(event):
             assert bool((gap <= half + 1e-12).all(-1).any(-1).all()), k
     with pytest.raises(ValueError, match=r"particles\['poker'\] must have shape"):
         Scope(cfg).run(event, particles={"poker": torch.zeros(3, 3), "tool": torch.zeros(3, 3)})
+    nan = {k: v.clone() for k, v in first.particles.items()}
+    nan["tool"][0, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"particles\['tool'\] contains NaN"):
+        Scope(cfg).run(event, particles=nan)
     with pytest.raises(TypeError, match="init must be a previous ScopeResult"):
         Scope(cfg).run(event, init=first.particles)
     with pytest.raises(ValueError, match="not both"):
